@@ -1,0 +1,315 @@
+"""Model cards: TOML files that hold a scenario, the effects switched on, the
+analyst's model, its priors and the solver settings.
+
+A card is validated against :data:`DEFAULTS`: every key must exist there (unknown
+keys are an error, so a typo never silently falls back to a default), have the
+same type, and pass the range checks in :func:`validate`.  ``--set key=value``
+overrides (``scan.n_transits=4``) are parsed as TOML values.
+
+Prior scales are in the units named in the comments of ``DEFAULTS``.
+"""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from . import instrument
+
+
+class CardError(ValueError):
+    """An invalid model card, with a one-line message naming the offending key."""
+
+
+_PRIOR = lambda family, scale, df=4.0: {"family": family, "scale": scale, "df": df}  # noqa: E731
+
+DEFAULTS: dict[str, Any] = {
+    "name": "default",
+    "description": "",
+    "scenario": {
+        "gmag_min": 10.0,
+        "gmag_max": 16.0,
+        "allow_extrapolation": False,
+        "n_g13": 37.0,  # expected stars with G < 13 in the window (the paper's count)
+        "catalogue": "",  # path to an ECSV/CSV catalogue; "" = synthetic field
+        "window_al_deg": 0.4,
+        "window_ac_deg": 0.56,  # 6 CCD rows span 0.594 deg; margin for aberration/rotation
+        "pm_median_masyr": 20.0,
+        "pm_sigma_ln": 1.1,
+        "pm_max_masyr": 1000.0,
+    },
+    "scan": {
+        "start": "2014-07-25T10:31:26",  # EPSL start, TCB
+        "n_transits": 8,
+        "n_columns": 8,  # AF1..AF8 (AF9 row 4 is the WFS)
+        "first_fov": "preceding",
+        "precession_phase_deg": 180.0,  # EPSL: nu frozen at 180 deg (the paper)
+        "solar_aspect_deg": 45.0,
+        "spin_rate_as_s": 59.9605,  # the paper's value; GPDB: 59.9641857803
+        "column_interval_s": 4.42,  # the paper's value (one CCD crossing time)
+        "window_s": 15.0,  # observations within +-15 s of the NEP crossing
+    },
+    "instrument": {
+        "ccd_rows": [1, 2, 3, 4, 5, 6],  # 1-based rows (of 7) that carry calibration
+        "basic_angle_deg": 106.5,
+    },
+    "effects": {
+        "aberration": True,
+        "deflection": True,
+        "proper_motion": True,
+        "parallax": False,
+        "calibration": True,
+        "noise": True,
+    },
+    "truth": {
+        "calibration_sigma_mas": [2.0, 1.0, 0.5],  # per Legendre degree 0, 1, 2
+        "noise_scale": 1.0,  # multiplies Table 1 sigmas
+        "outlier_fraction": 0.0,  # fraction of observations replaced by outliers
+        "outlier_sigma": 20.0,  # outlier size in units of sigma
+    },
+    "model": {
+        "proper_motion": True,
+        "parallax": False,
+        "calibration": True,
+        "quadratic": False,  # Eq. 5 quadratic plate terms
+        "likelihood": "normal",  # or "student_t"
+        "student_t_df": 4.0,
+    },
+    "priors": {
+        "positions": _PRIOR("flat", 3600.0),  # eta0, zeta0 [arcsec]
+        # proper motions [mas/yr]: the rms per component of the synthetic field's motions
+        # (lognormal |pm|, median 20 mas/yr, log-sigma 1.1: sqrt(20^2 exp(2 1.1^2) / 2) = 47),
+        # so that the prior's second moment matches the population it describes
+        "pm": _PRIOR("normal", 47.0),
+        "parallax": _PRIOR("normal", 10.0),  # [mas]
+        "plate_linear": _PRIOR("normal", 0.1),  # a, b, d, e about the identity [1]
+        "plate_offset": _PRIOR("normal", 60.0),  # c, f [arcsec]
+        "plate_quad": _PRIOR("normal", 10.0),  # quadratic terms [1/rad]
+        "cal": _PRIOR("normal", 2.0),  # calibration coefficients [mas] (the paper's ~2 mas scatter)
+    },
+    "gauge": {
+        "mode": "constraints",  # or "prior": no constraints, priors regularise
+    },
+    "solver": {
+        "max_iter": 30,
+        "tol_uas": 1e-4,  # stop when the largest step is below this
+        "n_draws": 1000,  # Laplace draws in the posterior group
+    },
+    "nuts": {
+        "chains": 4,
+        "warmup": 200,
+        "draws": 500,
+        "preconditioner": "whitened",  # "whitened", "dense_mass" or "plain"
+        "max_tree_depth": 10,
+        "target_accept": 0.8,
+    },
+}
+
+PRIOR_FAMILIES = ("flat", "normal", "student_t", "laplace")
+
+
+def _merge(base: dict, new: dict, path: str = "") -> None:
+    for key, value in new.items():
+        where = f"{path}{key}"
+        if key not in base:
+            known = ", ".join(sorted(base))
+            raise CardError(f"unknown card key '{where}' (known here: {known})")
+        ref = base[key]
+        if isinstance(ref, dict):
+            if not isinstance(value, dict):
+                raise CardError(f"card key '{where}' must be a table")
+            _merge(ref, value, where + ".")
+            continue
+        base[key] = _coerce(ref, value, where)
+
+
+def _coerce(ref, value, where):
+    if isinstance(ref, bool):
+        if not isinstance(value, bool):
+            raise CardError(f"card key '{where}' must be true or false, got {value!r}")
+        return value
+    if isinstance(ref, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise CardError(f"card key '{where}' must be a number, got {value!r}")
+        return float(value)
+    if isinstance(ref, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise CardError(f"card key '{where}' must be an integer, got {value!r}")
+        return value
+    if isinstance(ref, str):
+        if not isinstance(value, str):
+            raise CardError(f"card key '{where}' must be a string, got {value!r}")
+        return value
+    if isinstance(ref, list):
+        if not isinstance(value, list) or not value:
+            raise CardError(f"card key '{where}' must be a non-empty list, got {value!r}")
+        return [_coerce(ref[0], v, where) for v in value]
+    raise CardError(f"card key '{where}' has an unsupported type")  # pragma: no cover
+
+
+def validate(card: dict) -> dict:
+    """Range checks that the type checks cannot express; returns ``card``."""
+
+    def need(cond, msg):
+        if not cond:
+            raise CardError(msg)
+
+    sc, scan, ins, tr = card["scenario"], card["scan"], card["instrument"], card["truth"]
+    lo, hi = float(instrument.TABLE1_G[0]), float(instrument.TABLE1_G[-1])
+    need(sc["gmag_min"] < sc["gmag_max"], "scenario.gmag_min must be below scenario.gmag_max")
+    if not sc["allow_extrapolation"]:
+        for key in ("gmag_min", "gmag_max"):
+            need(
+                lo <= sc[key] <= hi,
+                f"scenario.{key} = {sc[key]} is outside the noise model's range {lo:.0f}..{hi:.0f}"
+                " (set scenario.allow_extrapolation = true to extrapolate)",
+            )
+    need(sc["n_g13"] > 0, "scenario.n_g13 must be positive")
+    for key in ("window_al_deg", "window_ac_deg", "pm_median_masyr", "pm_sigma_ln", "pm_max_masyr"):
+        need(sc[key] > 0, f"scenario.{key} must be positive")
+    need(scan["n_transits"] >= 1, "scan.n_transits must be at least 1")
+    need(1 <= scan["n_columns"] <= 9, "scan.n_columns must be in 1..9 (AF1..AF9)")
+    need(scan["first_fov"] in ("preceding", "following"), "scan.first_fov must be 'preceding' or 'following'")
+    for key in ("spin_rate_as_s", "column_interval_s", "window_s"):
+        need(scan[key] > 0, f"scan.{key} must be positive")
+    need(0 < scan["solar_aspect_deg"] < 90, "scan.solar_aspect_deg must be in (0, 90)")
+    rows = ins["ccd_rows"]
+    need(all(1 <= r <= 7 for r in rows), "instrument.ccd_rows must be in 1..7")
+    need(rows == sorted(set(rows)), "instrument.ccd_rows must be increasing and unique")
+    need(rows == list(range(rows[0], rows[-1] + 1)), "instrument.ccd_rows must be contiguous")
+    need(0 < ins["basic_angle_deg"] < 180, "instrument.basic_angle_deg must be in (0, 180)")
+    need(len(tr["calibration_sigma_mas"]) == 3, "truth.calibration_sigma_mas needs 3 values (degrees 0..2)")
+    need(all(s >= 0 for s in tr["calibration_sigma_mas"]), "truth.calibration_sigma_mas must be >= 0")
+    need(tr["noise_scale"] > 0, "truth.noise_scale must be positive (a negative sigma is meaningless)")
+    need(0 <= tr["outlier_fraction"] < 0.5, "truth.outlier_fraction must be in [0, 0.5)")
+    need(tr["outlier_sigma"] > 0, "truth.outlier_sigma must be positive")
+    m = card["model"]
+    need(m["likelihood"] in ("normal", "student_t"), "model.likelihood must be 'normal' or 'student_t'")
+    need(m["student_t_df"] > 0, "model.student_t_df must be positive")
+    for name, prior in card["priors"].items():
+        need(prior["family"] in PRIOR_FAMILIES, f"priors.{name}.family must be one of {PRIOR_FAMILIES}")
+        need(prior["scale"] > 0, f"priors.{name}.scale must be positive")
+        need(prior["df"] > 0, f"priors.{name}.df must be positive")
+    need(card["gauge"]["mode"] in ("constraints", "prior"), "gauge.mode must be 'constraints' or 'prior'")
+    if card["gauge"]["mode"] == "prior":
+        for name in ("pm", "cal"):
+            need(card["priors"][name]["family"] != "flat", f"gauge.mode = 'prior' needs a proper priors.{name}")
+    s = card["solver"]
+    need(s["max_iter"] >= 1, "solver.max_iter must be at least 1")
+    need(s["tol_uas"] > 0, "solver.tol_uas must be positive")
+    need(s["n_draws"] >= 1, "solver.n_draws must be at least 1")
+    n = card["nuts"]
+    need(n["chains"] >= 1 and n["warmup"] >= 0 and n["draws"] >= 1, "nuts.chains, nuts.draws >= 1, nuts.warmup >= 0")
+    need(n["preconditioner"] in ("whitened", "dense_mass", "plain"), "nuts.preconditioner must be whitened, dense_mass or plain")
+    need(0 < n["target_accept"] < 1, "nuts.target_accept must be in (0, 1)")
+    need(n["max_tree_depth"] >= 1, "nuts.max_tree_depth must be at least 1")
+    return card
+
+
+def parse_set(items: list[str] | None) -> dict:
+    """``["scan.n_transits=4", "name='x'"]`` -> nested dict (values parsed as TOML)."""
+    out: dict = {}
+    for item in items or []:
+        if "=" not in item:
+            raise CardError(f"--set expects key=value, got {item!r}")
+        key, raw = item.split("=", 1)
+        key = key.strip()
+        try:
+            value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw.strip()  # bare strings need no quotes
+        node = out
+        parts = key.split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = value
+    return out
+
+
+def builtin_cards_dir() -> Path:
+    """Directory of the cards shipped with the package (``models/`` in the repo)."""
+    repo = Path(__file__).resolve().parent.parent / "models"
+    if repo.is_dir():
+        return repo
+    return Path(str(resources.files("diffastro_bayes") / "cards"))
+
+
+def resolve_card_path(name_or_path: str | Path) -> Path:
+    """A card file path, or the name of a shipped card (``full_g16``)."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" and p.exists():
+        return p
+    cand = builtin_cards_dir() / f"{Path(name_or_path).stem}.toml"
+    if cand.exists():
+        return cand
+    if p.exists():
+        return p
+    known = ", ".join(sorted(q.stem for q in builtin_cards_dir().glob("*.toml")))
+    raise CardError(f"no card '{name_or_path}' (not a file; shipped cards: {known})")
+
+
+def load_card(name_or_path: str | Path | None = None, overrides: list[str] | dict | None = None) -> dict:
+    """Load, merge over the defaults, apply overrides and validate a card."""
+    card = copy.deepcopy(DEFAULTS)
+    if name_or_path is not None:
+        path = resolve_card_path(name_or_path)
+        try:
+            data = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as err:
+            raise CardError(f"{path}: not valid TOML ({err})") from None
+        _merge(card, data)
+        if "name" not in data:
+            card["name"] = path.stem
+    else:
+        card = load_card("default") if (builtin_cards_dir() / "default.toml").exists() else card
+    if overrides:
+        _merge(card, parse_set(overrides) if isinstance(overrides, list) else overrides)
+    return validate(card)
+
+
+def card_from_dict(data: dict) -> dict:
+    """Validate a card given as a (possibly partial) nested dict."""
+    card = copy.deepcopy(DEFAULTS)
+    _merge(card, data)
+    return validate(card)
+
+
+def dumps(card: dict) -> str:
+    """The card as TOML text (what is recorded in output files)."""
+    lines: list[str] = []
+
+    def val(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, list):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        return repr(v)
+
+    def emit(table: dict, prefix: str):
+        scalars = {k: v for k, v in table.items() if not isinstance(v, dict)}
+        if prefix and scalars:
+            lines.append(f"[{prefix}]")
+        for k, v in scalars.items():
+            lines.append(f"{k} = {val(v)}")
+        if scalars:
+            lines.append("")
+        for k, v in table.items():
+            if isinstance(v, dict):
+                emit(v, f"{prefix}.{k}" if prefix else k)
+
+    emit(card, "")
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def loads(text: str) -> dict:
+    """Parse a card recorded by :func:`dumps` (as stored in a simulation file)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise CardError(f"recorded card is not valid TOML ({err})") from None
+    return card_from_dict(data)

@@ -1,0 +1,190 @@
+"""The gauge of differential astrometry: what the data cannot see, and how it is fixed.
+
+Differential (overlapping-frame) astrometry measures positions relative to the frames,
+whose plate constants are free.  Some parameter combinations change no prediction
+(exactly, or to below 1e-3 micro-arcsecond for any realistic parameter values) and
+must be fixed by a convention.  Measured on the default card (see
+``tests/test_gauge.py``, ``docs/gauge.md``) they are, per field of view ``f`` and AF
+column ``n`` (absorbed by the plate constants of every frame of that column and FoV,
+and for the reference frame's own column by the reference positions):
+
+====================  ===============================================  ==========================
+direction             physical meaning                                 constraint (default gauge)
+====================  ===============================================  ==========================
+AL offset  (f, n)     common AL shift of all CCDs of a column          sum_rows cal_al[f,:,n,0] = 0
+AL zeta-slope (f, n)  AL shift linear in zeta across the column        sum_rows (u_r c0 + c1/2) = 0
+AC offset  (f, n)     common AC shift of the column                    sum_rows cal_ac[f,:,n,0] = 0
+AC zeta-slope (f, n)  AC scale across the column                       sum_rows (u_r c0 + c1/2) = 0
+AL/AC zeta^2 (f, n)   curvature across the column (quadratic plates)   sum_rows (...)  = 0
+proper-motion field   mean pm and its gradients (6): frame drift       sum_j pm_j (1, u_j, v_j) = 0
+====================  ===============================================  ==========================
+
+``u_r`` is the row's offset from the centre of the calibrated rows in units of the row
+pitch; ``(u_j, v_j)`` are the stars' positions in the reference frame (from the data,
+in units of 0.1 deg).  The slope modes are exactly null up to a second-order coupling
+with the AC calibration itself (``slope x C_AC`` ~ 1e-6 of the field), the offset
+modes are exactly null, the pm modes are null up to ``pm x gradient x dt^2``.
+The constraints fix each mode by a zero-sum convention, never by fixing a coefficient
+the data can see: calibration is relative to the mean of each column, proper motions
+are relative to the mean motion (and its linear gradient) of the field's stars.
+
+With ``gauge.mode = "prior"`` no constraint is applied and the priors alone make the
+posterior proper (prior-only regularisation; slow to sample, for comparison).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import jax.numpy as jnp
+
+from .plate import Layout, PlateData
+from .solver import Constraints, UnderdeterminedError
+
+POS_UNIT = np.radians(0.1)  # positions in the pm constraints are in units of 0.1 deg
+
+
+NULL_THRESHOLD = 1e-5
+"""Relative eigenvalue (Jacobi-scaled Schur complement) below which a direction counts as
+unseen by the data.  Measured on the default card: 96 eigenvalues lie below 3e-6 (77 of
+them below 3e-11), the next is 1.1e-3; see docs/gauge.md."""
+
+
+def candidate_rows(lay: Layout, pos_eta: np.ndarray, pos_zeta: np.ndarray):
+    """Physically named candidate gauge constraints, in order of preference.
+
+    Returns names, star rows (K, src, ns) and global rows (K, G)."""
+    S, ns, G = lay.n_src, lay.ns, lay.n_global
+    names, rows_s, rows_g = [], [], []
+
+    def add(name, cs=None, cg=None):
+        names.append(name)
+        rows_s.append(np.zeros((S, ns)) if cs is None else cs)
+        rows_g.append(np.zeros(G) if cg is None else cg)
+
+    if lay.pm:
+        u, v = pos_eta / POS_UNIT, pos_zeta / POS_UNIT
+        for comp, k in (("eta", 2), ("zeta", 3)):
+            for label, w in (("mean", np.ones(S)), ("d/d eta0", u), ("d/d zeta0", v)):
+                cs = np.zeros((S, ns))
+                cs[:, k] = w / S
+                add(f"pm_{comp} {label}", cs=cs)
+    if lay.calibration:
+        ur = np.arange(lay.n_rows) - 0.5 * (lay.n_rows - 1)
+        modes = [("offset", np.stack([np.ones_like(ur), 0 * ur, 0 * ur], 1)),
+                 ("zeta-slope", np.stack([ur, 0.5 + 0 * ur, 0 * ur], 1))]
+        if lay.quadratic:
+            modes.append(("zeta^2", np.stack([ur**2 + 1.0 / 12.0, ur, 1.0 / 6.0 + 0 * ur], 1)))
+        fov_name = ("preceding", "following")
+
+        def base(d, f, r, n):
+            return lay.n_plate + d * lay.n_cal_one + ((f * lay.n_rows + r) * lay.n_cols + n) * 3
+
+        for d, direction in enumerate(("al", "ac")):
+            for f in range(2):
+                for n in range(lay.n_cols):
+                    for label, mvec in modes:
+                        cg = np.zeros(G)
+                        for r in range(lay.n_rows):
+                            cg[base(d, f, r, n) : base(d, f, r, n) + 3] = mvec[r]
+                        add(f"cal_{direction} column {label} {fov_name[f]} AF{n + 1}", cg=cg)
+        for d, direction in enumerate(("al", "ac")):
+            for k in range(3):
+                for r in range(lay.n_rows):
+                    cg = np.zeros(G)
+                    for f in range(2):
+                        for n in range(lay.n_cols):
+                            cg[base(d, f, r, n) + k] = 1.0
+                    add(f"cal_{direction} row-common degree {k} row index {r}", cg=cg)
+    K = len(names)
+    Cs = np.stack(rows_s) if K else np.zeros((0, S, ns))
+    Cg = np.stack(rows_g) if K else np.zeros((0, G))
+    return names, Cs, Cg
+
+
+def null_space(nm, threshold: float = NULL_THRESHOLD):
+    """Near-null directions of the unconstrained problem, in Jacobi-scaled coordinates.
+
+    Returns (relative eigenvalues of all global directions, null vectors (n_null, src, ns),
+    (n_null, G), the scalings ds, dg).  Every null direction has a global part (a pure
+    star-parameter change always changes that star's predictions), so it is a
+    null eigenvector g of the scaled Schur complement with star part s = -D^-1 B g."""
+    D, B, Gg = (np.asarray(a) for a in (nm.D, nm.B, nm.Gg))
+    ds = 1 / np.sqrt(np.einsum("sii->si", D))
+    dg = 1 / np.sqrt(np.maximum(np.diag(Gg), 1e-300))
+    Dt = D * ds[:, :, None] * ds[:, None, :]
+    Bt = B * ds[:, :, None] * dg[None, None, :]
+    W = np.linalg.solve(Dt, Bt)
+    Sc = Gg * dg[:, None] * dg[None, :] - np.einsum("sik,sil->kl", Bt, W)
+    ev, V = np.linalg.eigh(0.5 * (Sc + Sc.T))
+    rel = ev / ev[-1]
+    k = int(np.sum(rel < threshold))
+    Ng = V[:, :k].T
+    Ns = -np.einsum("sik,nk->nsi", W, Ng)
+    return rel, Ns, Ng, ds, dg
+
+
+def select_constraints(names, Cs, Cg, Ns, Ng, ds, dg, tol: float = 0.05):
+    """Greedily keep the candidates that fix a new null direction, until all are fixed.
+
+    A constraint fixes the gauge without touching what the data see iff the kept set,
+    restricted to the null space, is square and well conditioned; so candidates are taken
+    in order while at least a fraction ``tol`` of their null-space part is new (a
+    candidate that adds only a sliver would be satisfied by huge null moves and in
+    effect constrain what the data see).  Returns the kept indices."""
+    CN = (np.einsum("ksi,nsi->kn", Cs * ds[None], Ns) + (Cg * dg[None]) @ Ng.T)
+    norms = np.sqrt(np.sum((Cs * ds[None]) ** 2, axis=(1, 2)) + np.sum((Cg * dg[None]) ** 2, axis=1))
+    CN = CN / np.maximum(norms, 1e-300)[:, None]
+    basis: list[np.ndarray] = []
+    kept = []
+    for i, row in enumerate(CN):
+        r = row.copy()
+        for q in basis:
+            r -= (q @ r) * q
+        nr = np.linalg.norm(r)
+        if nr > tol * max(np.linalg.norm(row), 1e-300):
+            basis.append(r / nr)
+            kept.append(i)
+        if len(kept) == Ng.shape[0]:
+            break
+    return kept
+
+
+class GaugeAnalysis:
+    """What :func:`analyse` found: the spectrum, the null count and the kept constraints."""
+
+    def __init__(self, spectrum, n_null, names, rejected):
+        self.spectrum, self.n_null, self.names, self.rejected = spectrum, n_null, names, rejected
+
+    def summary(self) -> str:
+        nxt = self.spectrum[self.n_null] if self.n_null < len(self.spectrum) else float("nan")
+        return (f"{self.n_null} null directions (relative eigenvalue < {NULL_THRESHOLD:g}; next {nxt:.2g}); "
+                f"{len(self.names)} constraints")
+
+
+def analyse(lay: Layout, card: dict, nm, pos_eta, pos_zeta):
+    """Find the null directions at a data-only linearisation and choose named constraints."""
+    if card["gauge"]["mode"] != "constraints":
+        G = lay.n_global
+        return Constraints((), jnp.zeros((0, lay.n_src, lay.ns)), jnp.zeros((0, G))), None
+    names, Cs, Cg = candidate_rows(lay, pos_eta, pos_zeta)
+    rel, Ns, Ng, ds, dg = null_space(nm)
+    kept = select_constraints(names, Cs, Cg, Ns, Ng, ds, dg)
+    if len(kept) < Ng.shape[0]:
+        raise UnderdeterminedError(
+            f"{Ng.shape[0] - len(kept)} of {Ng.shape[0]} unseen directions are not gauge modes of "
+            "differential astrometry (no candidate constraint fixes them): some parameter block is not "
+            "determined by the data; fewer calibration unknowns or more stars are needed")
+    rejected = [names[i] for i in range(len(names)) if i not in set(kept)]
+    cons = Constraints(tuple(names[i] for i in kept), jnp.asarray(Cs[kept]), jnp.asarray(Cg[kept]))
+    return cons, GaugeAnalysis(rel, Ng.shape[0], cons.names, rejected)
+
+
+def drop(cons: Constraints, k: int) -> Constraints:
+    """The constraints without row ``k`` (for rank tests)."""
+    keep = np.array([i for i in range(len(cons.names)) if i != k], dtype=int)
+    return Constraints(tuple(cons.names[i] for i in keep), cons.Cs[keep], cons.Cg[keep])
+
+
+def relative_spectrum(nm) -> np.ndarray:
+    """Eigenvalues of the Jacobi-scaled Schur complement relative to the largest (ascending)."""
+    return null_space(nm)[0]

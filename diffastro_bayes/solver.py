@@ -1,0 +1,348 @@
+"""Structured Gauss-Newton MAP and Laplace covariance for the plate model.
+
+The normal matrix of the plate model has block-arrow structure: one small block per
+star (``ns`` = 2..5 parameters: reference position, proper motion, parallax), coupled
+only to the global block (plate constants of frames 1.., calibration).  Each
+Gauss-Newton step eliminates the star blocks (Schur complement), solves the dense
+global system together with the linear gauge constraints (a KKT system with
+Lagrange multipliers) and back-substitutes.  Nothing of size (obs x params) or
+(params x params) over the stars is ever formed: memory grows linearly with the
+number of stars.
+
+Notation: ``theta_s`` (src, ns) star parameters, ``theta_g`` (G,) global parameters,
+``C_s theta_s + C_g theta_g = 0`` the gauge constraints (K rows).
+Objective: ``0.5 * sum rho(r_o) + sum prior terms`` with ``r = (pred - obs)/sigma``.
+Non-Gaussian terms (Student-t likelihood, Student-t / Laplace priors) use iteratively
+reweighted least squares; their Laplace covariance uses the Fisher information.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+
+from . import constants as C
+from .plate import Layout, PlateData, predict_local, star_position
+
+FLAT, NORMAL, STUDENT_T, LAPLACE = 0, 1, 2, 3
+FAMILY_CODE = {"flat": FLAT, "normal": NORMAL, "student_t": STUDENT_T, "laplace": LAPLACE}
+
+
+class UnderdeterminedError(ValueError):
+    """The data cannot determine a parameter block (too few stars or observations)."""
+
+
+class PriorVec(NamedTuple):
+    """Prior of every parameter: family code, location, scale, df (star (src, ns) and global (G,))."""
+
+    kind_s: jax.Array
+    loc_s: jax.Array
+    scale_s: jax.Array
+    df_s: jax.Array
+    kind_g: jax.Array
+    loc_g: jax.Array
+    scale_g: jax.Array
+    df_g: jax.Array
+
+
+class Constraints(NamedTuple):
+    names: tuple
+    Cs: jax.Array  # (K, src, ns)
+    Cg: jax.Array  # (K, G)
+
+    def arrays(self) -> "Constraints":
+        """The same constraints without names (a pure array pytree, for jit)."""
+        return Constraints((), self.Cs, self.Cg)
+
+
+class Index(NamedTuple):
+    """Where each observation's local parameters sit in the global vector (dummy = G)."""
+
+    src: jax.Array  # (obs,)
+    gidx: jax.Array  # (obs, n_local_global)
+
+
+# --- priors -----------------------------------------------------------------------------
+
+
+def prior_vectors(card: dict, lay: Layout) -> PriorVec:
+    """Per-parameter prior arrays from the card's ``[priors]`` (units: see cards.DEFAULTS)."""
+    pr = card["priors"]
+    unit = {"positions": C.AS2RAD, "pm": C.MASYR2RADDAY, "parallax": C.MAS2RAD, "plate_linear": 1.0,
+            "plate_offset": C.AS2RAD, "plate_quad": 1.0, "cal": C.MAS2RAD}
+
+    def spec(block, n, loc=0.0):
+        q = pr[block]
+        return (np.full(n, FAMILY_CODE[q["family"]]), np.broadcast_to(np.asarray(loc, float), (n,)).copy(),
+                np.full(n, q["scale"] * unit[block]), np.full(n, q["df"]))
+
+    star_blocks = ["positions", "positions"] + ["pm", "pm"] * lay.pm + ["parallax"] * lay.parallax
+    s = [spec(b, lay.n_src) for b in star_blocks]
+    kind_s, loc_s, scale_s, df_s = (np.stack([x[i] for x in s], axis=1) for i in range(4))
+    plate_blocks = ["plate_linear", "plate_linear", "plate_offset", "plate_linear", "plate_linear", "plate_offset"]
+    plate_loc = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
+    if lay.quadratic:
+        plate_blocks += ["plate_quad"] * 6
+        plate_loc += [0.0] * 6
+    g = [spec(b, lay.n_frame - 1, l) for b, l in zip(plate_blocks, plate_loc)]
+    g = [np.stack([x[i] for x in g], axis=1).reshape(-1) for i in range(4)]
+    if lay.calibration:
+        c = spec("cal", lay.n_cal)
+        g = [np.concatenate([g[i], c[i]]) for i in range(4)]
+    return PriorVec(*(jnp.asarray(a) for a in (kind_s, loc_s, scale_s, df_s, *g)))
+
+
+def _prior_terms(theta, kind, loc, scale, df):
+    """Gradient and (IRLS/Fisher) curvature of -log prior; and its value."""
+    z = (theta - loc) / scale
+    w_t = (df + 1.0) / (df + z * z)
+    w_l = 1.0 / jnp.maximum(jnp.abs(z), 1e-6)
+    w = jnp.select([kind == NORMAL, kind == STUDENT_T, kind == LAPLACE], [1.0, w_t, w_l], 0.0)
+    grad = w * z / scale
+    fisher = jnp.select([kind == NORMAL, kind == STUDENT_T, kind == LAPLACE],
+                        [1.0, (df + 1.0) / (df + 3.0), 1.0], 0.0) / scale**2
+    curv_irls = w / scale**2
+    val = jnp.select([kind == NORMAL, kind == STUDENT_T, kind == LAPLACE],
+                     [0.5 * z * z, 0.5 * (df + 1.0) * jnp.log1p(z * z / df), jnp.abs(z)], 0.0)
+    return grad, curv_irls, fisher, val
+
+
+# --- linearisation ---------------------------------------------------------------------
+
+
+def build_index(lay: Layout, data: PlateData) -> Index:
+    G = lay.n_global
+    nc = lay.n_plate_coef
+    frame = np.asarray(data.frame)
+    plate = np.where(frame[:, None] > 0, (frame[:, None] - 1) * nc + np.arange(nc)[None], G)
+    parts = [plate]
+    if lay.calibration:
+        base = ((np.asarray(data.fov) * lay.n_rows + np.asarray(data.row)) * lay.n_cols + np.asarray(data.col)) * 3
+        cal = lay.n_plate + base[:, None] + np.arange(3)[None]
+        parts += [cal, cal + lay.n_cal_one]
+    return Index(src=jnp.asarray(data.source), gidx=jnp.asarray(np.concatenate(parts, axis=1), dtype=jnp.int64))
+
+
+def _local_vectors(lay: Layout, theta_s, theta_g, idx: Index):
+    tg = jnp.concatenate([theta_g, jnp.zeros(1)])
+    zs = theta_s[idx.src]
+    zg = tg[idx.gidx]
+    frame0 = idx.gidx[:, 0] == lay.n_global
+    ident = jnp.concatenate([jnp.array([1.0, 0, 0, 0, 1.0, 0]), jnp.zeros(lay.n_plate_coef - 6)])
+    nc = lay.n_plate_coef
+    zg = zg.at[:, :nc].set(jnp.where(frame0[:, None], ident[None], zg[:, :nc]))
+    return zs, zg
+
+
+def _residual_local(lay: Layout, zs, zg, dt, dpe, dpz, leg, eta_ref, spin, eta, zeta, se, sz):
+    nc = lay.n_plate_coef
+    X, Y = star_position(zs, dt, dpe, dpz, lay)
+    quad = zg[6:12] if lay.quadratic else None
+    if lay.calibration:
+        ca, cc = zg[nc : nc + 3], zg[nc + 3 : nc + 6]
+    else:
+        ca = cc = jnp.zeros(3)
+    pe, pz = predict_local(X, Y, zg[:6], quad, ca, cc, leg, eta_ref, spin)
+    return jnp.stack([(pe - eta) / se, (pz - zeta) / sz])
+
+
+def linearize(lay: Layout, theta_s, theta_g, data: PlateData, idx: Index):
+    """Whitened residuals r (obs, 2) and local Jacobians Js (obs, 2, ns), Jg (obs, 2, nl)."""
+    zs, zg = _local_vectors(lay, theta_s, theta_g, idx)
+    ns = lay.ns
+
+    def f(z, *obs):
+        return _residual_local(lay, z[:ns], z[ns:], *obs)
+
+    z = jnp.concatenate([zs, zg], axis=1)
+    obs = (data.dt, data.dplx_eta, data.dplx_zeta, data.leg, data.eta_ref, data.spin,
+           data.eta, data.zeta, data.sigma_eta, data.sigma_zeta)
+    r = jax.vmap(f)(z, *obs)
+    J = jax.vmap(jax.jacfwd(f))(z, *obs)
+    return r, J[:, :, :ns], J[:, :, ns:]
+
+
+def _obs_weights(r, likelihood_t_df):
+    """IRLS weights and Fisher factors of the likelihood (Gaussian: 1)."""
+    if likelihood_t_df is None:
+        return jnp.ones_like(r), jnp.ones_like(r)
+    nu = likelihood_t_df
+    return (nu + 1.0) / (nu + r * r), jnp.full_like(r, (nu + 1.0) / (nu + 3.0))
+
+
+def objective(lay, theta_s, theta_g, data, idx, prior: PriorVec, likelihood_t_df=None):
+    """Negative log posterior (up to a constant) at (theta_s, theta_g)."""
+    r, _, _ = linearize(lay, theta_s, theta_g, data, idx)
+    if likelihood_t_df is None:
+        nll = 0.5 * jnp.sum(r * r)
+    else:
+        nll = 0.5 * (likelihood_t_df + 1.0) * jnp.sum(jnp.log1p(r * r / likelihood_t_df))
+    ps = _prior_terms(theta_s, prior.kind_s, prior.loc_s, prior.scale_s, prior.df_s)[3]
+    pg = _prior_terms(theta_g, prior.kind_g, prior.loc_g, prior.scale_g, prior.df_g)[3]
+    return nll + jnp.sum(ps) + jnp.sum(pg)
+
+
+class Normal(NamedTuple):
+    """Block-arrow normal equations: D (src, ns, ns), B (src, ns, G), Gg (G, G), gradients."""
+
+    D: jax.Array
+    B: jax.Array
+    Gg: jax.Array
+    gs: jax.Array
+    gg: jax.Array
+
+
+def assemble(lay: Layout, r, Js, Jg, idx: Index, w) -> Normal:
+    """Scatter the local normal-equation blocks (weights w (obs, 2)) into the arrow."""
+    G, S = lay.n_global, lay.n_src
+    Jsw = Js * w[..., None]
+    Jgw = Jg * w[..., None]
+    D = jax.ops.segment_sum(jnp.einsum("oki,okj->oij", Jsw, Js), idx.src, num_segments=S)
+    gs = jax.ops.segment_sum(jnp.einsum("oki,ok->oi", Jsw, r), idx.src, num_segments=S)
+    sg = jnp.einsum("oki,okj->oij", Jsw, Jg)  # (obs, ns, nl)
+    B = jnp.zeros((S, lay.ns, G + 1)).at[idx.src[:, None, None], jnp.arange(lay.ns)[None, :, None],
+                                          idx.gidx[:, None, :]].add(sg)
+    gg_loc = jnp.einsum("oki,okj->oij", Jgw, Jg)
+    Gg = jnp.zeros((G + 1, G + 1)).at[idx.gidx[:, :, None], idx.gidx[:, None, :]].add(gg_loc)
+    gg = jnp.zeros(G + 1).at[idx.gidx].add(jnp.einsum("oki,ok->oi", Jgw, r))
+    return Normal(D, B[:, :, :G], Gg[:G, :G], gs, gg[:G])
+
+
+def add_prior(nm: Normal, theta_s, theta_g, prior: PriorVec, fisher: bool) -> Normal:
+    gs_, cs_irls, cs_f, _ = _prior_terms(theta_s, prior.kind_s, prior.loc_s, prior.scale_s, prior.df_s)
+    gg_, cg_irls, cg_f, _ = _prior_terms(theta_g, prior.kind_g, prior.loc_g, prior.scale_g, prior.df_g)
+    cs, cg = (cs_f, cg_f) if fisher else (cs_irls, cg_irls)
+    ns = nm.D.shape[-1]
+    D = nm.D + cs[:, :, None] * jnp.eye(ns)[None]
+    Gg = nm.Gg + jnp.diag(cg)
+    return Normal(D, nm.B, Gg, nm.gs + gs_, nm.gg + gg_)
+
+
+# --- the KKT solve ----------------------------------------------------------------------
+
+
+class Factor(NamedTuple):
+    """Factorisation of the constrained block-arrow system (scaled coordinates)."""
+
+    ds: jax.Array  # (src, ns) scaling of star parameters
+    dg: jax.Array  # (G,) scaling of globals
+    Lc: jax.Array  # (src, ns, ns) Cholesky factors of the scaled star blocks
+    U: jax.Array  # (src, ns, G+K) scaled [B, Cs^T]
+    lu: tuple  # LU factorisation of the reduced (G+K) system
+    R: jax.Array  # reduced system (for rank checks)
+
+
+def factorize(nm: Normal, cons: Constraints) -> Factor:
+    S, ns = nm.D.shape[:2]
+    G = nm.Gg.shape[0]
+    ds = 1.0 / jnp.sqrt(jnp.maximum(jnp.diagonal(nm.D, axis1=1, axis2=2), 1e-300))
+    dg = 1.0 / jnp.sqrt(jnp.maximum(jnp.diagonal(nm.Gg), 1e-300))
+    Dt = nm.D * ds[:, :, None] * ds[:, None, :]
+    Bt = nm.B * ds[:, :, None] * dg[None, None, :]
+    Gt = nm.Gg * dg[:, None] * dg[None, :]
+    Cs = cons.Cs * ds[None]
+    Cg = cons.Cg * dg[None]
+    norm = jnp.sqrt(jnp.sum(Cs**2, axis=(1, 2)) + jnp.sum(Cg**2, axis=1))
+    Cs, Cg = Cs / norm[:, None, None], Cg / norm[:, None]
+    Lc = jnp.linalg.cholesky(Dt)
+    U = jnp.concatenate([Bt, jnp.transpose(Cs, (1, 2, 0))], axis=2)  # (S, ns, G+K)
+    W = jax.scipy.linalg.solve_triangular(Lc, U, lower=True)  # L^{-1} U
+    K = Cg.shape[0]
+    top = jnp.concatenate([Gt, Cg.T], axis=1)
+    bot = jnp.concatenate([Cg, jnp.zeros((K, K))], axis=1)
+    V = jnp.concatenate([top, bot], axis=0)
+    Wf = W.reshape(S * ns, G + K)
+    R = V - Wf.T @ Wf
+    return Factor(ds, dg, Lc, U, jsl.lu_factor(R), R), norm
+
+
+def _chol_solve(Lc, b):
+    y = jax.scipy.linalg.solve_triangular(Lc, b, lower=True)
+    return jax.scipy.linalg.solve_triangular(jnp.swapaxes(Lc, -1, -2), y, lower=False)
+
+
+def kkt_solve(fac: Factor, rs, rg, rc):
+    """Solve [[D, B, Cs^T], [B^T, G, Cg^T], [Cs, Cg, 0]] x = [rs, rg, rc] (unscaled units).
+
+    ``rs`` (src, ns, m), ``rg`` (G, m), ``rc`` (K, m): m right-hand sides.  ``rc`` is in
+    the constraints' row-normalised scaled units (zeros for homogeneous constraints).
+    Returns xs (src, ns, m), xg (G, m).
+    """
+    rs_t = rs * fac.ds[:, :, None]
+    rg_t = rg * fac.dg[:, None]
+    Dinv_rs = _chol_solve(fac.Lc, rs_t)
+    red = jnp.concatenate([rg_t, rc], axis=0) - jnp.einsum("sik,sim->km", fac.U, Dinv_rs)
+    y = jsl.lu_solve(fac.lu, red)
+    xs_t = _chol_solve(fac.Lc, rs_t - jnp.einsum("sik,km->sim", fac.U, y))
+    G = rg.shape[0]
+    return xs_t * fac.ds[:, :, None], y[:G] * fac.dg[:, None]
+
+
+# --- Gauss-Newton ------------------------------------------------------------------------
+
+
+class State(NamedTuple):
+    theta_s: jax.Array
+    theta_g: jax.Array
+
+
+@functools.partial(jax.jit, static_argnames=("lay", "t_df"))
+def gn_step(lay: Layout, theta_s, theta_g, data, idx, prior, cons, t_df=None):
+    """One (IRLS-)Gauss-Newton step; returns the new state, max |obs change| [rad], objective."""
+    r, Js, Jg = linearize(lay, theta_s, theta_g, data, idx)
+    w, _ = _obs_weights(r, t_df)
+    nm = add_prior(assemble(lay, r, Js, Jg, idx, w), theta_s, theta_g, prior, fisher=False)
+    fac, norm = factorize(nm, cons)
+    resid_c = (jnp.einsum("ksi,si->k", cons.Cs, theta_s) + cons.Cg @ theta_g) / norm
+    # constraints are scaled by d: C d x~ = C x, so the residual in scaled rows is resid_c
+    xs, xg = kkt_solve(fac, -nm.gs[:, :, None], -nm.gg[:, None], -resid_c[:, None])
+    ds, dg = xs[:, :, 0], xg[:, 0]
+    # change of every prediction (first order), in rad
+    sig = jnp.stack([data.sigma_eta, data.sigma_zeta], -1)
+    dz_g = jnp.concatenate([dg, jnp.zeros(1)])[idx.gidx]
+    dpred = (jnp.einsum("oki,oi->ok", Js, ds[idx.src]) + jnp.einsum("oki,oi->ok", Jg, dz_g)) * sig
+    return theta_s + ds, theta_g + dg, jnp.max(jnp.abs(dpred)), jnp.max(jnp.abs(ds[:, :2]))
+
+
+@functools.partial(jax.jit, static_argnames=("lay", "t_df", "fisher"))
+def normal_at(lay: Layout, theta_s, theta_g, data, idx, prior, t_df=None, fisher=True, with_prior=True):
+    """Normal equations (Fisher information) at a point, with or without the prior."""
+    r, Js, Jg = linearize(lay, theta_s, theta_g, data, idx)
+    wi, wf = _obs_weights(r, t_df)
+    nm = assemble(lay, r, Js, Jg, idx, wf if fisher else wi)
+    return jax.lax.cond(with_prior, lambda: add_prior(nm, theta_s, theta_g, prior, fisher), lambda: nm)
+
+
+def covariance(fac: Factor, n_global: int):
+    """Laplace covariance: star blocks (src, ns, ns) and the global block (G, G).
+
+    Constrained inverse: the top-left block of the inverse KKT matrix."""
+    S, ns, GK = fac.U.shape
+    Rinv = jsl.lu_solve(fac.lu, jnp.eye(GK))
+    Dinv = _chol_solve(fac.Lc, jnp.broadcast_to(jnp.eye(ns), (S, ns, ns)))
+    V = jnp.einsum("sij,sjk->sik", Dinv, fac.U)
+    cov_s = Dinv + jnp.einsum("sik,kl,sjl->sij", V, Rinv, V)
+    cov_s = cov_s * fac.ds[:, :, None] * fac.ds[:, None, :]
+    cov_g = Rinv[:n_global, :n_global] * fac.dg[:, None] * fac.dg[None, :]
+    return cov_s, cov_g
+
+
+def perturbation_draws(key, lay, Js, Jg, idx, wf, prior_curv_s, prior_curv_g, fac, n_draws):
+    """Exact draws from the constrained Laplace approximation N(0, Sigma_c).
+
+    With H = J^T W J + P, a right-hand side e = J^T W^1/2 xi + P^1/2 xi' has covariance
+    H, and x = KKT^-1 [e; 0] then has covariance Sigma_c H Sigma_c = Sigma_c."""
+    k1, k2, k3 = jax.random.split(key, 3)
+    O = Js.shape[0]
+    xi = jax.random.normal(k1, (O, 2, n_draws)) * jnp.sqrt(wf)[..., None]
+    es = jax.ops.segment_sum(jnp.einsum("oki,okm->oim", Js, xi), idx.src, num_segments=lay.n_src)
+    eg = jnp.zeros((lay.n_global + 1, n_draws)).at[idx.gidx].add(jnp.einsum("oki,okm->oim", Jg, xi))[:-1]
+    es = es + jnp.sqrt(prior_curv_s)[..., None] * jax.random.normal(k2, es.shape)
+    eg = eg + jnp.sqrt(prior_curv_g)[..., None] * jax.random.normal(k3, eg.shape)
+    K = fac.lu[0].shape[0] - lay.n_global
+    return kkt_solve(fac, es, eg, jnp.zeros((K, n_draws)))

@@ -12,6 +12,7 @@ Prior scales are in the units named in the comments of ``DEFAULTS``.
 from __future__ import annotations
 
 import copy
+import math
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -96,7 +97,7 @@ DEFAULTS: dict[str, Any] = {
     "solver": {
         "max_iter": 30,
         "tol_uas": 1e-4,  # stop when the largest step is below this
-        "n_draws": 1000,  # Laplace draws in the posterior group
+        "n_draws": 500,  # Laplace draws in the posterior group
     },
     "nuts": {
         "chains": 4,
@@ -109,6 +110,7 @@ DEFAULTS: dict[str, Any] = {
 }
 
 PRIOR_FAMILIES = ("flat", "normal", "student_t", "laplace")
+MAX_STARS = 1e6  # synthetic fields: every star x frame pair is held in memory
 
 
 def _merge(base: dict, new: dict, path: str = "") -> None:
@@ -134,6 +136,8 @@ def _coerce(ref, value, where):
     if isinstance(ref, float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise CardError(f"card key '{where}' must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise CardError(f"card key '{where}' must be a finite number, got {value!r}")
         return float(value)
     if isinstance(ref, int):
         if isinstance(value, bool) or not isinstance(value, int):
@@ -170,6 +174,25 @@ def validate(card: dict) -> dict:
     need(sc["n_g13"] > 0, "scenario.n_g13 must be positive")
     for key in ("window_al_deg", "window_ac_deg", "pm_median_masyr", "pm_sigma_ln", "pm_max_masyr"):
         need(sc[key] > 0, f"scenario.{key} must be positive")
+    need(sc["pm_median_masyr"] < sc["pm_max_masyr"], "scenario.pm_median_masyr must be below scenario.pm_max_masyr")
+    if not sc["catalogue"]:
+        from .catalogue import G_PIVOT, expected_count
+
+        need(sc["gmag_min"] < G_PIVOT, f"scenario.gmag_min must be below {G_PIVOT:g} for a synthetic field "
+             "(n_g13 counts the stars from gmag_min to G = 13)")
+        import numpy as np
+
+        with np.errstate(over="ignore"):  # an extrapolated faint limit can overflow: inf stars
+            n_exp = expected_count(width_al=1.0, width_ac=1.0, gmag_min=sc["gmag_min"], gmag_max=sc["gmag_max"],
+                                   n_g13=sc["n_g13"])
+        need(n_exp <= MAX_STARS, f"the synthetic field would hold {n_exp:.3g} stars on average; at most "
+             f"{MAX_STARS:.0e} fit in memory (lower scenario.n_g13 or scenario.gmag_max)")
+    try:
+        from astropy.time import Time
+
+        Time(scan["start"], scale="tcb")
+    except (ValueError, TypeError):
+        raise CardError(f"scan.start = {scan['start']!r} is not a date (ISO 8601, e.g. '2014-07-25T10:31:26')") from None
     need(scan["n_transits"] >= 1, "scan.n_transits must be at least 1")
     need(1 <= scan["n_columns"] <= 9, "scan.n_columns must be in 1..9 (AF1..AF9)")
     need(scan["first_fov"] in ("preceding", "following"), "scan.first_fov must be 'preceding' or 'following'")
@@ -225,6 +248,8 @@ def parse_set(items: list[str] | None) -> dict:
         parts = key.split(".")
         for p in parts[:-1]:
             node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise CardError(f"--set {item!r} conflicts with an earlier --set of {p!r}")
         node[parts[-1]] = value
     return out
 

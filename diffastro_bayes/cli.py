@@ -28,7 +28,8 @@ def _user_errors():
     from .solver import UnderdeterminedError
 
     return (CardError, CatalogueError, FileFormatError, MagnitudeRangeError, SimulationError,
-            UnderdeterminedError, FileNotFoundError, PermissionError, IsADirectoryError)
+            UnderdeterminedError, FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError,
+            FileExistsError)
 
 
 def _card(args, card_arg="card"):
@@ -65,6 +66,7 @@ def solve_tree(sim, card, method="map", *, progress=True, nuts_options=None, see
 def cmd_solve(args):
     from . import cards, diagnostics, fit, io
 
+    io.check_not_input(args.out, args.input, args.card)
     sim = io.read_tree(args.input)
     card = cards.load_card(args.card, args.set) if args.card else _recorded(sim, args.set)
     opts = {k: v for k, v in (("chains", args.chains), ("warmup", args.warmup), ("draws", args.draws),
@@ -107,7 +109,8 @@ def cmd_run(args):
     io.write_tree(tree, out / "fit.nc")
     t2 = time.perf_counter()
     table = diagnostics.stability_table(tree)
-    table.to_csv(out / "stability.csv", index=False)
+    with io.atomic_output(out / "stability.csv") as tmp:
+        table.to_csv(tmp, index=False)
     al, ac = diagnostics.normalized_residual_std(tree)
     n_src = sim["constant_data"].sizes["source"]
     print(f"card '{card['name']}', seed {args.seed}: {n_src} stars, {sim['observed_data'].sizes['obs']} "

@@ -171,7 +171,7 @@ def solve_map(tree: xr.DataTree, card: dict | None = None, *, progress: bool = F
         warnings.warn(f"Gauss-Newton did not reach {card['solver']['tol_uas']} uas in {it} iterations "
                       f"(last step {step / C.UAS2RAD:.3g} uas)", RuntimeWarning, stacklevel=2)
     nm = solver.normal_at(lay, theta_s, theta_g, data, idx, prior, t_df=t_df, fisher=True, with_prior=True)
-    fac, _ = solver.factorize(nm, cons)
+    fac, _ = solver.factorize(nm, cons.arrays())
     _check_rank(fac, lay, cons)
     cov_s, cov_g = solver.covariance(fac, lay.n_global)
     return MapResult(lay, data, idx, prior, cons, theta_s, theta_g, cov_s, cov_g, it, converged,
@@ -180,12 +180,16 @@ def solve_map(tree: xr.DataTree, card: dict | None = None, *, progress: bool = F
 
 def _check_rank(fac: solver.Factor, lay: Layout, cons: solver.Constraints) -> None:
     """The constrained system must be non-singular; name the block of any null vector."""
+    piv = np.abs(np.diag(np.asarray(fac.lu[0])))
+    if np.all(np.isfinite(piv)) and piv.min() > 1e-10 * piv.max():
+        return  # LU pivots show a well-conditioned system; else look closer
     R = np.asarray(fac.R)
-    sv = np.linalg.svd(R, compute_uv=False)
+    ev = np.linalg.eigvalsh(0.5 * (R + R.T))
+    sv = np.sort(np.abs(ev))[::-1]
     if sv[-1] > 1e-11 * sv[0]:
         return
-    _, _, vt = np.linalg.svd(R)
-    v = np.abs(vt[-1, : lay.n_global])
+    w, vecs = np.linalg.eigh(0.5 * (R + R.T))
+    v = np.abs(vecs[: lay.n_global, int(np.argmin(np.abs(w)))])
     k = int(np.argmax(v))
     if k < lay.n_plate:
         what = f"plate constants of frame {k // lay.n_plate_coef + 1}"
@@ -223,10 +227,10 @@ def laplace_draws(res: MapResult, n_draws: int, seed: int = 0) -> dict:
     _, _, cs_f, _ = solver._prior_terms(res.theta_s, res.prior.kind_s, res.prior.loc_s, res.prior.scale_s, res.prior.df_s)
     _, _, cg_f, _ = solver._prior_terms(res.theta_g, res.prior.kind_g, res.prior.loc_g, res.prior.scale_g, res.prior.df_g)
     nm = solver.normal_at(lay, res.theta_s, res.theta_g, res.data, res.index, res.prior, t_df=res.t_df)
-    fac, _ = solver.factorize(nm, res.constraints)
+    fac, _ = solver.factorize(nm, res.constraints.arrays())
     key = jax.random.PRNGKey(seed)
     out = []
-    chunk = 250
+    chunk = 50
     for start in range(0, n_draws, chunk):
         m = min(chunk, n_draws - start)
         key, sub = jax.random.split(key)
@@ -251,7 +255,7 @@ def truth_vectors(truth: xr.Dataset, lay: Layout):
     return pack(lay, p)
 
 
-def truth_in_gauge(res: MapResult, truth: xr.Dataset, n_iter: int = 8) -> dict:
+def truth_in_gauge(res: MapResult, truth: xr.Dataset, n_iter: int = 6) -> dict:
     """The truth expressed in the fit's gauge.
 
     The point on the gauge-constraint surface that predicts exactly what the truth
@@ -268,7 +272,7 @@ def truth_in_gauge(res: MapResult, truth: xr.Dataset, n_iter: int = 8) -> dict:
     flat = res.prior._replace(kind_s=jnp.zeros_like(res.prior.kind_s), kind_g=jnp.zeros_like(res.prior.kind_g))
     for _ in range(n_iter):
         ts, tg, step, _ = solver.gn_step(lay, ts, tg, data_t, res.index, flat, res.constraints.arrays())
-        if float(step) < 1e-6 * C.UAS2RAD:
+        if float(step) < 1e-4 * C.UAS2RAD:
             break
     return unpack(lay, ts, tg)
 

@@ -1,7 +1,17 @@
-"""Reading and writing DataTree files: atomic writes, clear errors on bad files."""
+"""Reading and writing DataTree files: atomic writes, clear errors on bad files.
+
+Every failure a user can cause (a missing, unreadable or malformed file; an output
+that cannot be written) raises :class:`FileFormatError` (or its subclass
+:class:`OutputError`) with a one-line message, which the CLI prints without a
+traceback.  Outputs are written atomically: a temporary file in the target directory
+that replaces the target with ``os.replace`` only once it is complete, so a failed
+write leaves no partial file and an existing output untouched.  Inputs are only
+ever opened for reading.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 from pathlib import Path
@@ -14,23 +24,55 @@ class FileFormatError(ValueError):
     """An input file that is not what the command needs (one-line message)."""
 
 
+class OutputError(FileFormatError):
+    """An output that could not be written (nothing partial is left behind)."""
+
+
+def _one_line(err: BaseException) -> str:
+    msg = " ".join(str(err).split())
+    return f"{err.__class__.__name__}: {msg}" if msg else err.__class__.__name__
+
+
+def _check_output_path(path: Path) -> None:
+    if path.is_dir():
+        raise OutputError(f"{path} is a directory, not an output file")
+    if not path.parent.exists():
+        raise OutputError(f"output directory {path.parent} does not exist")
+    if not path.parent.is_dir():
+        raise OutputError(f"{path.parent} is not a directory")
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | os.PathLike, mode: int = 0o644):
+    """Context manager yielding a temporary path next to ``path``; on a clean exit the
+    temporary file replaces ``path`` (``os.replace``), on any error it is removed and
+    ``path`` is left as it was.  Write errors become :class:`OutputError`."""
+    path = Path(path)
+    _check_output_path(path)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as err:
+        raise OutputError(f"cannot write {path}: {_one_line(err)}") from None
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.chmod(tmp, mode)
+        os.replace(tmp, path)
+    except OSError as err:
+        Path(tmp).unlink(missing_ok=True)
+        raise OutputError(f"cannot write {path}: {_one_line(err)} (nothing written; any existing "
+                          "file is unchanged)") from None
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
 def write_tree(tree: xr.DataTree, path: str | os.PathLike) -> Path:
     """Write ``tree`` to netCDF atomically: a temporary file in the target directory,
     then ``os.replace``.  An existing file is only ever replaced by a complete new one."""
     path = Path(path)
-    if path.is_dir():
-        raise FileFormatError(f"{path} is a directory, not an output file")
-    if not path.parent.exists():
-        raise FileFormatError(f"output directory {path.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_output(path) as tmp:
         tree.to_netcdf(tmp, engine="h5netcdf", invalid_netcdf=False)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 
@@ -39,12 +81,16 @@ def read_tree(path: str | os.PathLike) -> xr.DataTree:
     path = Path(path)
     if not path.exists():
         raise FileFormatError(f"{path}: no such file")
+    if path.is_dir():
+        raise FileFormatError(f"{path} is a directory, not a netCDF file")
     try:
         with xr.open_datatree(path, engine="h5netcdf") as t:
             return t.load()
-    except (OSError, ValueError) as err:
-        raise FileFormatError(f"{path}: not a readable netCDF/DataTree file ({err.__class__.__name__}: {err})") from None
+    except Exception as err:  # noqa: BLE001 - a damaged file can fail in any layer (h5py, netCDF, xarray)
+        raise FileFormatError(f"{path}: not a readable netCDF/DataTree file ({_one_line(err)})") from None
 
+
+# --- observation files ------------------------------------------------------------------
 
 OBS_VARS = {"observed_data": {"eta": "rad", "zeta": "rad"}}
 CONST_VARS = {
@@ -53,34 +99,74 @@ CONST_VARS = {
     "plx_factor_zeta": "rad/rad", "source_id": "1", "gmag": "mag", "frame_t": "d", "frame_eta_ref": "rad",
     "field_rotation_rate": "rad/d",
 }
+"""Variables the plate model reads, with the ``units`` attribute each must carry."""
+
+_DIMS = {"eta": ("obs",), "zeta": ("obs",), "source_id": ("source",), "gmag": ("source",),
+         "frame_t": ("frame",), "frame_eta_ref": ("frame",), "field_rotation_rate": ()}
+_INT_VARS = ("source_idx", "frame_idx", "fov_idx", "ccd_row_idx", "ccd_col_idx", "source_id")
+# dimensions (and their coordinates) that the model and the fit file use; fixed sizes where known
+_REQUIRED_DIMS = {"obs": None, "source": None, "frame": None, "fov": 2, "ccd_row": None, "ccd_col": None,
+                  "degree": 3}
 
 
 def validate_observations(tree: xr.DataTree, name: str = "input") -> None:
-    """Check that an observation file has what the plate model reads, with clear errors."""
+    """Check that an observation file has what the plate model reads, with clear errors.
+
+    Groups ``observed_data`` and ``constant_data``; every variable of :data:`OBS_VARS`
+    and :data:`CONST_VARS` with its units, dimensions and dtype; finite values; positive
+    sigmas; integer labels inside their dimensions (and consistent with the frame
+    layout where the file records it); unique ``source_id``; at least one observation
+    in the reference frame.  Whether the data determine every parameter block (enough
+    observations per star, stars per frame and per CCD) depends on the model and is
+    checked by :func:`diffastro_bayes.fit.check_determined` before solving.
+    """
     for group in ("observed_data", "constant_data"):
         if group not in tree.children:
             raise FileFormatError(f"{name}: missing group '{group}' (is this a diffastro simulation file?)")
     od, cd = tree["observed_data"], tree["constant_data"]
-    for var, unit in {**OBS_VARS["observed_data"]}.items():
+    for dim, size in _REQUIRED_DIMS.items():
+        ds = od if dim == "obs" else cd
+        if dim not in ds.sizes:
+            where = "observed_data" if dim == "obs" else "constant_data"
+            raise FileFormatError(f"{name}: {where} has no '{dim}' dimension")
+        if size is not None and ds.sizes[dim] != size:
+            raise FileFormatError(f"{name}: constant_data dimension '{dim}' has size {ds.sizes[dim]}, expected {size}")
+        if dim != "obs" and dim not in cd.coords:
+            raise FileFormatError(f"{name}: constant_data has no coordinate '{dim}'")
+    for var, unit in OBS_VARS["observed_data"].items():
         _check_var(od, var, unit, name, "observed_data")
     for var, unit in CONST_VARS.items():
         _check_var(cd, var, unit, name, "constant_data")
-    n_obs = od["eta"].size
-    for var in ("zeta",):
-        if od[var].size != n_obs:
-            raise FileFormatError(f"{name}: observed_data/{var} has {od[var].size} values, eta has {n_obs}")
+    n_obs = od.sizes["obs"]
+    if n_obs == 0:
+        raise FileFormatError(f"{name}: the file holds no observations")
+    if "obs" in cd.sizes and cd.sizes["obs"] != n_obs:
+        raise FileFormatError(f"{name}: constant_data has {cd.sizes['obs']} observations, observed_data has {n_obs}")
     for var in ("sigma_eta", "sigma_zeta"):
         v = np.asarray(cd[var].values)
         if np.any(v <= 0):
             raise FileFormatError(f"{name}: constant_data/{var} has {int(np.sum(v <= 0))} non-positive sigmas")
-    n_src, n_frame = cd.sizes.get("source", 0), cd.sizes.get("frame", 0)
-    for var, n in (("source_idx", n_src), ("frame_idx", n_frame)):
+    sizes = {"source_idx": cd.sizes["source"], "frame_idx": cd.sizes["frame"], "fov_idx": cd.sizes["fov"],
+             "ccd_row_idx": cd.sizes["ccd_row"], "ccd_col_idx": cd.sizes["ccd_col"]}
+    for var, n in sizes.items():
         v = np.asarray(cd[var].values)
-        if v.size != n_obs:
-            raise FileFormatError(f"{name}: constant_data/{var} has {v.size} values for {n_obs} observations")
         if v.size and (v.min() < 0 or v.max() >= n):
-            raise FileFormatError(f"{name}: constant_data/{var} holds labels outside 0..{n - 1}")
-    if int(np.asarray(cd["frame_idx"].values == 0).sum()) == 0:
+            bad = int(np.sum((v < 0) | (v >= n)))
+            raise FileFormatError(f"{name}: constant_data/{var} holds {bad} labels outside 0..{n - 1}")
+    frame = np.asarray(cd["frame_idx"].values)
+    for obs_var, frame_var in (("fov_idx", "frame_fov"), ("ccd_col_idx", "frame_col")):
+        if frame_var in cd.data_vars and cd[frame_var].dims == ("frame",):
+            layout = np.asarray(cd[frame_var].values)
+            bad = int(np.sum(np.asarray(cd[obs_var].values) != layout[frame]))
+            if bad:
+                raise FileFormatError(f"{name}: constant_data/{obs_var} disagrees with {frame_var}[frame_idx] "
+                                      f"for {bad} observations")
+    sid = np.asarray(cd["source_id"].values)
+    uniq, counts = np.unique(sid, return_counts=True)
+    if np.any(counts > 1):
+        raise FileFormatError(f"{name}: constant_data/source_id {int(uniq[counts > 1][0])} is duplicated "
+                              f"({int(np.sum(counts > 1))} duplicated ids)")
+    if int(np.sum(frame == 0)) == 0:
         raise FileFormatError(f"{name}: no observation in the reference frame (frame 0)")
 
 
@@ -90,6 +176,23 @@ def _check_var(ds, var, unit, name, group):
     got = ds[var].attrs.get("units")
     if got != unit:
         raise FileFormatError(f"{name}: {group}/{var} has units {got!r}, expected {unit!r}")
+    dims = _DIMS.get(var, ("obs",))
+    if ds[var].dims != dims:
+        raise FileFormatError(f"{name}: {group}/{var} has dimensions {ds[var].dims}, expected {dims}")
     v = np.asarray(ds[var].values)
+    if var in _INT_VARS:
+        if v.dtype.kind not in "iu":
+            raise FileFormatError(f"{name}: {group}/{var} must hold integers, has dtype {v.dtype}")
+        return
+    if v.dtype.kind not in "fiu":
+        raise FileFormatError(f"{name}: {group}/{var} must be numeric, has dtype {v.dtype}")
     if v.dtype.kind == "f" and not np.all(np.isfinite(v)):
         raise FileFormatError(f"{name}: {group}/{var} has {int(np.sum(~np.isfinite(v)))} NaN or infinite values")
+
+
+def check_not_input(out: str | os.PathLike, *inputs: str | os.PathLike) -> None:
+    """Refuse an output path that is one of the inputs (inputs are never modified)."""
+    out = Path(out)
+    for inp in inputs:
+        if inp is not None and out.exists() and Path(inp).exists() and os.path.samefile(out, inp):
+            raise OutputError(f"--out {out} would overwrite the input {inp}; choose another output file")

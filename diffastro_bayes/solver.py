@@ -151,6 +151,7 @@ def _residual_local(lay: Layout, zs, zg, dt, dpe, dpz, leg, eta_ref, spin, eta, 
     return jnp.stack([(pe - eta) / se, (pz - zeta) / sz])
 
 
+@functools.partial(jax.jit, static_argnames=("lay",))
 def linearize(lay: Layout, theta_s, theta_g, data: PlateData, idx: Index):
     """Whitened residuals r (obs, 2) and local Jacobians Js (obs, 2, ns), Jg (obs, 2, nl)."""
     zs, zg = _local_vectors(lay, theta_s, theta_g, idx)
@@ -175,6 +176,7 @@ def _obs_weights(r, likelihood_t_df):
     return (nu + 1.0) / (nu + r * r), jnp.full_like(r, (nu + 1.0) / (nu + 3.0))
 
 
+@functools.partial(jax.jit, static_argnames=("lay", "likelihood_t_df"))
 def objective(lay, theta_s, theta_g, data, idx, prior: PriorVec, likelihood_t_df=None):
     """Negative log posterior (up to a constant) at (theta_s, theta_g)."""
     r, _, _ = linearize(lay, theta_s, theta_g, data, idx)
@@ -237,6 +239,7 @@ class Factor(NamedTuple):
     R: jax.Array  # reduced system (for rank checks)
 
 
+@jax.jit
 def factorize(nm: Normal, cons: Constraints) -> Factor:
     S, ns = nm.D.shape[:2]
     G = nm.Gg.shape[0]
@@ -266,6 +269,7 @@ def _chol_solve(Lc, b):
     return jax.scipy.linalg.solve_triangular(jnp.swapaxes(Lc, -1, -2), y, lower=False)
 
 
+@jax.jit
 def kkt_solve(fac: Factor, rs, rg, rc):
     """Solve [[D, B, Cs^T], [B^T, G, Cg^T], [Cs, Cg, 0]] x = [rs, rg, rc] (unscaled units).
 
@@ -318,6 +322,7 @@ def normal_at(lay: Layout, theta_s, theta_g, data, idx, prior, t_df=None, fisher
     return jax.lax.cond(with_prior, lambda: add_prior(nm, theta_s, theta_g, prior, fisher), lambda: nm)
 
 
+@functools.partial(jax.jit, static_argnames=("n_global",))
 def covariance(fac: Factor, n_global: int):
     """Laplace covariance: star blocks (src, ns, ns) and the global block (G, G).
 
@@ -332,6 +337,7 @@ def covariance(fac: Factor, n_global: int):
     return cov_s, cov_g
 
 
+@functools.partial(jax.jit, static_argnames=("lay", "n_draws"))
 def perturbation_draws(key, lay, Js, Jg, idx, wf, prior_curv_s, prior_curv_g, fac, n_draws):
     """Exact draws from the constrained Laplace approximation N(0, Sigma_c).
 

@@ -1,0 +1,43 @@
+"""Shared fixtures: one small and one default-size simulation per test session."""
+
+from __future__ import annotations
+
+import jax
+import pytest
+
+import diffastro_bayes  # noqa: F401  (switches JAX to float64)
+from diffastro_bayes import cards, fit, simulate
+
+SMALL = {"scan": {"n_transits": 4}, "scenario": {"gmag_max": 15.0}}
+"""A reduced full-model scenario: 4 transits (32 frames), G < 15 (~150 stars)."""
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _x64():
+    assert jax.config.jax_enable_x64
+    yield
+
+
+@pytest.fixture(scope="session")
+def small_card():
+    return cards.card_from_dict(SMALL)
+
+
+@pytest.fixture(scope="session")
+def small_sim(small_card):
+    return simulate.simulate(small_card, seed=3)
+
+
+@pytest.fixture(scope="session")
+def small_map(small_sim, small_card):
+    return fit.solve_map(small_sim, small_card)
+
+
+@pytest.fixture(scope="session")
+def default_card():
+    return cards.load_card("default")
+
+
+@pytest.fixture(scope="session")
+def default_sim(default_card):
+    return simulate.simulate(default_card, seed=1)

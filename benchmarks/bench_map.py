@@ -1,0 +1,100 @@
+"""MAP solve time: structured Gauss-Newton vs scipy sparse vs NumPyro AutoDelta + Adam.
+
+On the default card and at N ~ 1000 stars, in one run: the MAP wall time after JIT,
+the JIT time, the scipy sparse (SuperLU KKT) Gauss-Newton from the same start, and
+NumPyro AutoDelta + Adam until every prediction is within 0.1 uas of the MAP (capped),
+with the ratios.  Run by hand:
+
+    python benchmarks/bench_map.py [--adam-cap 120] [--skip-1000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffastro_bayes import cards, fit, reference, simulate, solver
+from diffastro_bayes import constants as C
+from diffastro_bayes.plate import predict
+
+
+def time_map(sim, card):
+    t0 = time.perf_counter()
+    fit.solve_map(sim, card)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res = fit.solve_map(sim, card)
+    return res, first - (time.perf_counter() - t0), time.perf_counter() - t0
+
+
+def time_scipy(res):
+    ts0, tg0 = fit.initial_guess(res.layout, res.data)
+    reference.solve(res.layout, res.data, res.index, res.constraints, ts0, tg0, max_iter=2)  # warm the jit
+    t0 = time.perf_counter()
+    ts, tg, it = reference.solve(res.layout, res.data, res.index, res.constraints, ts0, tg0)
+    return time.perf_counter() - t0, it
+
+
+def time_adam(sim, card, res_prior, cap_s):
+    """AutoDelta + Adam on the NumPyro model (prior-only gauge, the model as NumPyro sees it)."""
+    import numpyro
+    from numpyro.infer import SVI, Trace_ELBO
+    from numpyro.infer.autoguide import AutoDelta
+
+    from diffastro_bayes import model
+
+    lay, data = res_prior.layout, res_prior.data
+    target = np.concatenate([np.asarray(a) for a in predict(res_prior.params, data)])
+    ts0, tg0 = fit.initial_guess(lay, data)
+    init = model.site_values(lay, ts0, tg0)
+    guide = AutoDelta(model.plate_model, init_loc_fn=numpyro.infer.init_to_value(values=init))
+    svi = SVI(model.plate_model, guide, numpyro.optim.Adam(1e-9), Trace_ELBO())
+    state = svi.init(jax.random.PRNGKey(0), data, lay, card)
+    step = jax.jit(lambda s: svi.update(s, data, lay, card)[0])
+    t0 = time.perf_counter()
+    n = 0
+    while True:
+        for _ in range(500):
+            state = step(state)
+        n += 500
+        p = guide.median(svi.get_params(state))
+        ts = jnp.stack([p[k] for k in lay.star_names()], axis=1)
+        parts = {k: p[model.site_name(k)] for k in ("plate", "cal_al", "cal_ac") if model.site_name(k) in p}
+        tg = model._join_global(lay, parts)
+        from diffastro_bayes.plate import unpack
+
+        got = np.concatenate([np.asarray(a) for a in predict(unpack(lay, ts, tg), data)])
+        err = np.max(np.abs(got - target)) / C.UAS2RAD
+        el = time.perf_counter() - t0
+        if err < 0.1 or el > cap_s:
+            return el, n, err
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--adam-cap", type=float, default=120.0, help="time cap for AutoDelta+Adam [s]")
+    ap.add_argument("--skip-1000", action="store_true", help="only the default card")
+    args = ap.parse_args()
+    cases = [("default (N~320)", {})] + ([] if args.skip_1000 else [("N~1000", {"scenario": {"n_g13": 115.0}})])
+    print("| case | stars | MAP after JIT [s] | JIT [s] | scipy sparse GN [s] | ratio MAP/scipy | "
+          "AutoDelta+Adam [s] (steps, final err uas) | ratio Adam/MAP |")
+    print("|---|---|---|---|---|---|---|---|")
+    for label, over in cases:
+        card = cards.card_from_dict(over)
+        sim = simulate.simulate(card, seed=1)
+        res, jit, t_map = time_map(sim, card)
+        t_sp, _ = time_scipy(res)
+        pcard = cards.card_from_dict({**over, "gauge": {"mode": "prior"}})
+        res_p = fit.solve_map(sim, pcard)
+        t_ad, n_ad, err = time_adam(sim, pcard, res_p, args.adam_cap)
+        capped = " capped" if err >= 0.1 else ""
+        print(f"| {label} | {sim['constant_data'].sizes['source']} | {t_map:.2f} | {jit:.1f} | {t_sp:.2f} | "
+              f"{t_map / t_sp:.2f} | {t_ad:.1f}{capped} ({n_ad}, {err:.2g}) | {t_ad / t_map:.0f}{'+' if capped else ''} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -146,6 +146,12 @@ def solve_map(tree: xr.DataTree, card: dict | None = None, *, progress: bool = F
     prior = solver.prior_vectors(card, lay)
     theta_s, theta_g = initial_guess(lay, data)
     nm0 = solver.normal_at(lay, theta_s, theta_g, data, idx, prior, fisher=True, with_prior=False)
+    if lay.parallax:
+        # within a day parallax is degenerate with proper motion star by star: it is
+        # regularised by its prior, not by a gauge constraint (docs/gauge.md)
+        _, _, curv, _ = solver._prior_terms(theta_s, prior.kind_s, prior.loc_s, prior.scale_s, prior.df_s)
+        curv = curv.at[:, : lay.ns - 1].set(0.0)
+        nm0 = nm0._replace(D=nm0.D + curv[:, :, None] * jnp.eye(lay.ns)[None])
     cons, analysis = gauge.analyse(lay, card, nm0, np.asarray(theta_s[:, 0]), np.asarray(theta_s[:, 1]))
     t_df = card["model"]["student_t_df"] if card["model"]["likelihood"] == "student_t" else None
     tol = card["solver"]["tol_uas"] * C.UAS2RAD
@@ -269,7 +275,10 @@ def truth_in_gauge(res: MapResult, truth: xr.Dataset, n_iter: int = 6) -> dict:
         return unpack(lay, ts, tg)
     pe, pz = predict(unpack(lay, ts, tg), res.data)
     data_t = res.data._replace(eta=pe, zeta=pz)
-    flat = res.prior._replace(kind_s=jnp.zeros_like(res.prior.kind_s), kind_g=jnp.zeros_like(res.prior.kind_g))
+    # flat priors, except for parallax, which is regularised by its prior (not a gauge mode)
+    keep = jnp.zeros(lay.ns, bool).at[lay.ns - 1].set(lay.parallax)
+    flat = res.prior._replace(kind_s=jnp.where(keep[None], res.prior.kind_s, 0),
+                              kind_g=jnp.zeros_like(res.prior.kind_g))
     for _ in range(n_iter):
         ts, tg, step, _ = solver.gn_step(lay, ts, tg, data_t, res.index, flat, res.constraints.arrays())
         if float(step) < 1e-4 * C.UAS2RAD:
@@ -311,8 +320,10 @@ def params_dataset(p: dict, lay: Layout, coords: dict, lead: tuple = (), attrs=N
 
 
 def fit_tree(tree: xr.DataTree, res: MapResult, *, n_draws: int | None = None, seed: int = 0) -> xr.DataTree:
-    """The fit file: posterior (Laplace draws), point_estimate, laplace_sd, residuals,
-    observed_data and constant_data copied through, truth in the fit's gauge."""
+    """The fit file: posterior (Laplace draws), log_likelihood (pointwise, first 200
+    draws only: ``model.LOGLIK_DRAWS``), log_prior (per latent block, every draw),
+    point_estimate, laplace_sd, residuals, observed_data and constant_data copied
+    through, truth in the fit's gauge."""
     lay = res.layout
     coords = _coords(tree, lay)
     n_draws = n_draws or res.card["solver"]["n_draws"]
@@ -330,9 +341,15 @@ def fit_tree(tree: xr.DataTree, res: MapResult, *, n_draws: int | None = None, s
     resid = xr.Dataset({"eta": xr.Variable("obs", np.asarray(re), {"units": "rad", "long_name": "observed - fitted"}),
                         "zeta": xr.Variable("obs", np.asarray(rz), {"units": "rad", "long_name": "observed - fitted"})},
                        coords={"obs": tree["observed_data"]["obs"].values})
+    from .model import log_groups  # numpyro is imported by model.py only
+
+    # log_prior for every draw, pointwise log_likelihood for the first model.LOGLIK_DRAWS (200)
+    log_lik, log_prior = log_groups({k: np.asarray(v)[None] for k, v in draws.items()}, lay, res.prior, res.data,
+                                    res.t_df, tree["observed_data"]["obs"].values)
     groups = {"/": xr.Dataset(attrs={**{k: v for k, v in tree.attrs.items()}, "card": cards.dumps(res.card),
                                      "fit_method": "map", "package_version": __version__}),
-              "posterior": post, "point_estimate": point, "laplace_sd": sd, "residuals": resid,
+              "posterior": post, "log_likelihood": log_lik, "log_prior": log_prior,
+              "point_estimate": point, "laplace_sd": sd, "residuals": resid,
               "observed_data": tree["observed_data"].to_dataset(), "constant_data": tree["constant_data"].to_dataset()}
     if "truth" in tree.children:
         tg = truth_in_gauge(res, tree["truth"].to_dataset())

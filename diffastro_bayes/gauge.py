@@ -17,7 +17,12 @@ AC offset  (f, n)     common AC shift of the column                    sum_rows 
 AC zeta-slope (f, n)  AC scale across the column                       sum_rows (u_r c0 + c1/2) = 0
 AL/AC zeta^2 (f, n)   curvature across the column (quadratic plates)   sum_rows (...)  = 0
 proper-motion field   mean pm and its gradients (6): frame drift       sum_j pm_j (1, u_j, v_j) = 0
+  (quadratic plates)  + its second derivatives (6)                     sum_j pm_j (u^2, uv, v^2) = 0
 ====================  ===============================================  ==========================
+
+Parallax (``model.parallax``) is not a gauge matter but, within a day, it is degenerate
+with the proper motion star by star (the parallax factor changes almost linearly in
+time): it is regularised by its prior, which the null-space analysis includes.
 
 ``u_r`` is the row's offset from the centre of the calibrated rows in units of the row
 pitch; ``(u_j, v_j)`` are the stars' positions in the reference frame (from the data,
@@ -63,8 +68,11 @@ def candidate_rows(lay: Layout, pos_eta: np.ndarray, pos_zeta: np.ndarray):
 
     if lay.pm:
         u, v = pos_eta / POS_UNIT, pos_zeta / POS_UNIT
+        field = [("mean", np.ones(S)), ("d/d eta0", u), ("d/d zeta0", v)]
+        if lay.quadratic:  # quadratic plate terms drifting in time absorb a quadratic pm field
+            field += [("d2/d eta0^2", u * u), ("d2/d eta0 d zeta0", u * v), ("d2/d zeta0^2", v * v)]
         for comp, k in (("eta", 2), ("zeta", 3)):
-            for label, w in (("mean", np.ones(S)), ("d/d eta0", u), ("d/d zeta0", v)):
+            for label, w in field:
                 cs = np.zeros((S, ns))
                 cs[:, k] = w / S
                 add(f"pm_{comp} {label}", cs=cs)

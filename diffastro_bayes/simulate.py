@@ -187,6 +187,23 @@ def snapshot(stars, geo, t, law, flags, t_pos=None):
 # --- scenario assembly ---------------------------------------------------------------
 
 
+@functools.partial(jax.jit, static_argnames=("law", "flags"))
+def _effects(stars, geo, t_obs, law, flags):
+    """Size of each physical effect on (eta, zeta) at fixed crossing times, and the
+    parallax factors.  Returns ((4, 2, obs) effects, (2, obs) parallax factors)."""
+    full = jnp.stack(snapshot(stars, geo, t_obs, law, flags))
+    eff = []
+    for name in ("aberration", "deflection", "proper_motion", "parallax"):
+        if getattr(flags, name):
+            eff.append(full - jnp.stack(snapshot(stars, geo, t_obs, law, flags._replace(**{name: False}))))
+        else:
+            eff.append(jnp.zeros_like(full))
+    plx = jax.jvp(lambda p: jnp.stack(snapshot(stars._replace(parallax=p), geo, t_obs, law,
+                                                flags._replace(parallax=True))),
+                  (jnp.zeros_like(stars.ra),), (jnp.ones_like(stars.ra),))[1]
+    return jnp.stack(eff), plx
+
+
 def flags_from_card(card) -> Flags:
     e = card["effects"]
     return Flags(e["aberration"], e["deflection"], e["proper_motion"], e["parallax"], e["calibration"])
@@ -342,24 +359,12 @@ def simulate(card: dict | None = None, seed: int = 0, *, progress: bool = False)
     row_i = out["row"] - rows[0]
     mu_obs = np.asarray(instrument.mu_of_zeta(zeta_obs, out["row"]))
 
-    # effects: each switched off in turn at the crossing time (true field angles)
-    t_obs = jnp.asarray(out["t"])
-    lt = law_tuple(law)
-    full = np.asarray(snapshot(stars, geo, t_obs, lt, flags))
-    effects = {}
-    for name in ("aberration", "deflection", "proper_motion", "parallax"):
-        if getattr(flags, name):
-            off = np.asarray(snapshot(stars, geo, t_obs, lt, flags._replace(**{name: False})))
-            effects[name] = full - off
-        else:
-            effects[name] = np.zeros_like(full)
+    # effects: each switched off in turn at the crossing time (true field angles), and the
+    # analyst-model parallax factors d(eta, zeta)/d(parallax), in one compiled function
+    effects, plx_factor = (np.asarray(a) for a in _effects(stars, geo, jnp.asarray(out["t"]), law_tuple(law), flags))
+    effects = dict(zip(("aberration", "deflection", "proper_motion", "parallax"), effects))
     effects["calibration"] = -np.stack([out["cal_eta"], out["cal_zeta"]])
     effects["noise"] = np.stack([n_eta, n_zeta])
-
-    # analyst-model parallax factors: d(eta, zeta)/d(parallax) [rad/rad]
-    plx_factor = np.asarray(jax.jvp(
-        lambda p: jnp.stack(snapshot(stars._replace(parallax=p), geo, t_obs, lt, flags._replace(parallax=True))),
-        (jnp.zeros(n_src),), (jnp.ones(n_src),))[1])
 
     truth = _truth(card, law, cat, stars, out, frame, source, sig_al, sig_ac, cal_al, cal_ac, zeta_ref, state, flags)
 

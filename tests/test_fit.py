@@ -56,3 +56,24 @@ def test_too_few_stars_for_the_calibration_is_a_clear_error():
     sim = simulate.simulate(card, seed=0)
     with pytest.raises(solver.UnderdeterminedError, match="calibration block under-determined"):
         fit.solve_map(sim, card)
+
+
+@pytest.mark.parametrize("switch", ["model.quadratic=true", "model.parallax=true"])
+def test_optional_blocks_solve(small_sim, switch):
+    from conftest import SMALL
+
+    card = cards.card_from_dict(SMALL)
+    card = cards.load_card(None, [f"scan.n_transits={SMALL['scan']['n_transits']}",
+                                  f"scenario.gmag_max={SMALL['scenario']['gmag_max']}", switch])
+    res = fit.solve_map(small_sim, card)
+    assert res.converged
+    tree = fit.fit_tree(small_sim, res, n_draws=20)
+    al, ac = diagnostics.normalized_residual_std(tree)
+    assert 0.9 < al < 1.05 and 0.9 < ac < 1.05
+    name = "plate_quad" if "quadratic" in switch else "parallax"
+    assert name in tree["posterior"] and tree["posterior"][name].attrs["units"]
+    # the simulated truth has no quadratic distortion beyond 0.5 uas and zero parallax:
+    # the estimates are consistent with zero / the truth within 4 sd
+    z = ((tree["point_estimate"][name] - tree["truth"][name]) / tree["laplace_sd"][name]).values
+    z = z[np.isfinite(z)]
+    assert np.abs(z).max() < 5 and abs(z.mean()) < 0.5

@@ -1,0 +1,109 @@
+"""Min-ESS per second: the default (whitened) NUTS against plain NumPyro NUTS.
+
+In one run, on the same problem at N ~ 75 and N ~ 300 stars (the default card, full
+linear model at G < 16, with ``scenario.n_g13`` scaled so that the expected number of
+stars is N): the whitened sampler (MAP + Laplace whitening, ``--warmup`` 100, no
+mass-matrix adaptation) and plain NumPyro NUTS (diagonal mass matrix, prior-only gauge,
+started at the data-only initial guess, ``--plain-warmup`` 500), 1 chain each,
+``--draws`` 500; plain NUTS stops drawing once ``--plain-cap`` seconds (warm-up included; the
+warm-up always completes) have passed.
+Times exclude JIT compilation (measured separately); the whitened time includes the
+MAP and the whitening.  Min-ESS is the minimum bulk ESS over all free parameters.
+Run by hand:
+
+    python benchmarks/bench_nuts.py [--n 75 300] [--plain-cap 600]
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import time
+
+import arviz as az
+import numpy as np
+
+from diffastro_bayes import cards, catalogue, fit, nuts, simulate
+
+
+def card_for(n_stars: int) -> dict:
+    card = cards.load_card("default")
+    sc = card["scenario"]
+    per = catalogue.expected_count(width_al=np.radians(sc["window_al_deg"]), width_ac=np.radians(sc["window_ac_deg"]),
+                                   gmag_min=sc["gmag_min"], gmag_max=sc["gmag_max"], n_g13=1.0)
+    sc["n_g13"] = n_stars / per
+    return cards.validate(card)
+
+
+def min_ess(lay, theta):
+    post = fit.params_dataset(nuts.unpack_draws(lay, theta), lay, coords_of(lay), ("chain", "draw"))
+    d = nuts.diagnostics(post, {k: np.ones(post[k].shape[2:]) for k in post.data_vars})
+    return d["min_ess_bulk"], d["min_ess_bulk_param"]
+
+
+def coords_of(lay):
+    return {"source": np.arange(lay.n_src), "frame": np.arange(lay.n_frame), "plate_coeff": fit.PLATE_COEFFS,
+            "quad_coeff": fit.QUAD_COEFFS, "fov": ["preceding", "following"], "ccd_row": np.arange(lay.n_rows),
+            "ccd_col": np.arange(lay.n_cols), "degree": np.arange(3)}
+
+
+def run(n_stars, args):
+    card = card_for(n_stars)
+    sim = simulate.simulate(card, seed=args.seed)
+    fit.solve_map(sim, card)  # JIT of the MAP
+    t0, c0 = time.perf_counter(), time.process_time()
+    res = fit.solve_map(sim, card)
+    t_map, c_map = time.perf_counter() - t0, time.process_time() - c0
+    lay = res.layout
+    print(f"\nN = {lay.n_src} stars, {lay.n_params} parameters, {sim['observed_data'].sizes['obs']} observations, "
+          f"{len(res.constraints.names)} gauge constraints; MAP {t_map:.2f} s")
+    w = nuts.Sampler(lay, card, "whitened", 1, args.warmup, args.draws)
+    t_jit = w.compile(res)
+    c0 = time.process_time()
+    theta, extra, tt = w.run(res, seed=1)
+    c_w = time.process_time() - c0 + c_map
+    t_w = t_map + tt["setup_s"] + tt["sampling_s"]
+    ess_w, where_w = min_ess(lay, theta)
+    depth_w = np.mean(np.log2(np.maximum(extra["num_steps"], 1)).astype(int) + 1)
+    print(f"whitened: JIT {t_jit:.1f} s; MAP + whitening {t_map + tt['setup_s']:.2f} s, sampling {tt['sampling_s']:.1f} s "
+          f"({args.warmup} + {theta.shape[1]}), tree depth {depth_w:.1f}, {int(extra['diverging'].sum())} divergences, "
+          f"min ESS {ess_w:.0f} ({where_w}) -> {ess_w / t_w:.2f} min-ESS/s (CPU {ess_w / c_w:.2f}/s)")
+
+    pcard = copy.deepcopy(card)
+    pcard["gauge"]["mode"] = "prior"
+    res_p = fit.solve_map(sim, cards.validate(pcard))
+    p = nuts.Sampler(lay, pcard, "plain", 1, args.plain_warmup, args.draws)
+    t_jit_p = p.compile(res_p)
+    c0 = time.process_time()
+    theta_p, extra_p, tp = p.run(res_p, seed=1, time_limit=args.plain_cap)
+    c_p = time.process_time() - c0
+    t_p = tp["setup_s"] + tp["sampling_s"]
+    ess_p, where_p = min_ess(lay, theta_p)
+    depth_p = np.mean(np.log2(np.maximum(extra_p["num_steps"], 1)).astype(int) + 1)
+    capped = theta_p.shape[1] < args.draws
+    print(f"plain:    JIT {t_jit_p:.1f} s; sampling {t_p:.1f} s ({args.plain_warmup} + {theta_p.shape[1]}"
+          f"{', capped at %.0f s' % args.plain_cap if capped else ''}), tree depth {depth_p:.1f}, "
+          f"{int(extra_p['diverging'].sum())} divergences, min ESS {ess_p:.1f} ({where_p}) -> "
+          f"{ess_p / t_p:.4f} min-ESS/s (CPU {ess_p / c_p:.4f}/s)")
+    print(f"ratio whitened / plain: {(ess_w / t_w) / (ess_p / t_p):.0f}x wall, {(ess_w / c_w) / (ess_p / c_p):.0f}x CPU")
+    return ess_w / t_w, ess_p / t_p
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--n", type=int, nargs="+", default=[75, 300], help="target numbers of stars")
+    ap.add_argument("--warmup", type=int, default=100)
+    ap.add_argument("--plain-warmup", type=int, default=500)
+    ap.add_argument("--draws", type=int, default=500)
+    ap.add_argument("--plain-cap", type=float, default=600.0, help="wall-clock cap on plain NUTS sampling [s]")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args()
+    import os
+
+    print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}; arviz {az.__version__}")
+    for n in args.n:
+        run(n, args)
+
+
+if __name__ == "__main__":
+    main()

@@ -111,6 +111,7 @@ DEFAULTS: dict[str, Any] = {
 
 PRIOR_FAMILIES = ("flat", "normal", "student_t", "laplace")
 MAX_STARS = 1e6  # synthetic fields: every star x frame pair is held in memory
+MAX_TRANSITS = 1461  # a year of EPSL at four transits a day
 
 
 def _merge(base: dict, new: dict, path: str = "") -> None:
@@ -118,11 +119,11 @@ def _merge(base: dict, new: dict, path: str = "") -> None:
         where = f"{path}{key}"
         if key not in base:
             known = ", ".join(sorted(base))
-            raise CardError(f"unknown card key '{where}' (known here: {known})")
+            raise CardError(f"unknown card key {where!r} (known here: {known})")
         ref = base[key]
         if isinstance(ref, dict):
             if not isinstance(value, dict):
-                raise CardError(f"card key '{where}' must be a table")
+                raise CardError(f"card key {where!r} must be a table")
             _merge(ref, value, where + ".")
             continue
         base[key] = _coerce(ref, value, where)
@@ -131,27 +132,27 @@ def _merge(base: dict, new: dict, path: str = "") -> None:
 def _coerce(ref, value, where):
     if isinstance(ref, bool):
         if not isinstance(value, bool):
-            raise CardError(f"card key '{where}' must be true or false, got {value!r}")
+            raise CardError(f"card key {where!r} must be true or false, got {value!r}")
         return value
     if isinstance(ref, float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise CardError(f"card key '{where}' must be a number, got {value!r}")
+            raise CardError(f"card key {where!r} must be a number, got {value!r}")
         if not math.isfinite(value):
-            raise CardError(f"card key '{where}' must be a finite number, got {value!r}")
+            raise CardError(f"card key {where!r} must be a finite number, got {value!r}")
         return float(value)
     if isinstance(ref, int):
         if isinstance(value, bool) or not isinstance(value, int):
-            raise CardError(f"card key '{where}' must be an integer, got {value!r}")
+            raise CardError(f"card key {where!r} must be an integer, got {value!r}")
         return value
     if isinstance(ref, str):
         if not isinstance(value, str):
-            raise CardError(f"card key '{where}' must be a string, got {value!r}")
+            raise CardError(f"card key {where!r} must be a string, got {value!r}")
         return value
     if isinstance(ref, list):
         if not isinstance(value, list) or not value:
-            raise CardError(f"card key '{where}' must be a non-empty list, got {value!r}")
+            raise CardError(f"card key {where!r} must be a non-empty list, got {value!r}")
         return [_coerce(ref[0], v, where) for v in value]
-    raise CardError(f"card key '{where}' has an unsupported type")  # pragma: no cover
+    raise CardError(f"card key {where!r} has an unsupported type")  # pragma: no cover
 
 
 def validate(card: dict) -> dict:
@@ -194,6 +195,7 @@ def validate(card: dict) -> dict:
     except (ValueError, TypeError):
         raise CardError(f"scan.start = {scan['start']!r} is not a date (ISO 8601, e.g. '2014-07-25T10:31:26')") from None
     need(scan["n_transits"] >= 1, "scan.n_transits must be at least 1")
+    need(scan["n_transits"] <= MAX_TRANSITS, f"scan.n_transits must be at most {MAX_TRANSITS} (a year of EPSL)")
     need(1 <= scan["n_columns"] <= 9, "scan.n_columns must be in 1..9 (AF1..AF9)")
     need(scan["first_fov"] in ("preceding", "following"), "scan.first_fov must be 'preceding' or 'following'")
     for key in ("spin_rate_as_s", "column_interval_s", "window_s"):
@@ -302,6 +304,9 @@ def card_from_dict(data: dict) -> dict:
     return validate(card)
 
 
+_TOML_ESCAPES = {'"': '\\"', "\\": "\\\\", "\n": "\\n", "\t": "\\t", "\r": "\\r"}
+
+
 def dumps(card: dict) -> str:
     """The card as TOML text (what is recorded in output files)."""
     lines: list[str] = []
@@ -309,8 +314,9 @@ def dumps(card: dict) -> str:
     def val(v):
         if isinstance(v, bool):
             return "true" if v else "false"
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, str):  # a TOML basic string: escape quotes, backslashes, control characters
+            return '"' + "".join(_TOML_ESCAPES.get(ch) or (f"\\u{ord(ch):04x}" if ord(ch) < 0x20 or ord(ch) == 0x7F
+                                                           else ch) for ch in v) + '"'
         if isinstance(v, list):
             return "[" + ", ".join(val(x) for x in v) + "]"
         return repr(v)

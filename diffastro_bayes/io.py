@@ -84,6 +84,10 @@ def read_tree(path: str | os.PathLike) -> xr.DataTree:
     if path.is_dir():
         raise FileFormatError(f"{path} is a directory, not a netCDF file")
     try:
+        import h5py
+
+        with h5py.File(path, "r"):  # first with h5py: a failed h5netcdf open leaves a half-made object behind
+            pass
         with xr.open_datatree(path, engine="h5netcdf") as t:
             return t.load()
     except Exception as err:  # noqa: BLE001 - a damaged file can fail in any layer (h5py, netCDF, xarray)
@@ -161,6 +165,7 @@ def validate_observations(tree: xr.DataTree, name: str = "input") -> None:
             if bad:
                 raise FileFormatError(f"{name}: constant_data/{obs_var} disagrees with {frame_var}[frame_idx] "
                                       f"for {bad} observations")
+    _check_plausible(od, cd, frame, name)
     sid = np.asarray(cd["source_id"].values)
     uniq, counts = np.unique(sid, return_counts=True)
     if np.any(counts > 1):
@@ -168,6 +173,34 @@ def validate_observations(tree: xr.DataTree, name: str = "input") -> None:
                               f"({int(np.sum(counts > 1))} duplicated ids)")
     if int(np.sum(frame == 0)) == 0:
         raise FileFormatError(f"{name}: no observation in the reference frame (frame 0)")
+
+
+MAX_FIELD_ANGLE = 0.035
+"""rad (2 deg): the largest |eta - frame_eta_ref| and |zeta| an observation may have (the
+astrometric field is 0.7 deg across); values beyond it are in other units or frames."""
+MAX_SIGMA = 1e-4
+"""rad (~20 arcsec): the largest plausible measurement sigma (Table 1 gives ~0.1..4 mas)."""
+MAX_FRAME_OFFSET = 0.01
+"""d (~14 min): the largest |t - frame_t| (observations lie within seconds of the frame epoch)."""
+
+
+def _check_plausible(od, cd, frame, name):
+    """Values that are finite and correctly labelled but cannot be field angles in rad, times
+    in days or sigmas in rad (the usual sign of a unit mix-up such as mas labelled rad)."""
+    d_eta = np.abs(np.asarray(od["eta"].values) - np.asarray(cd["frame_eta_ref"].values)[frame])
+    checks = [
+        ("observed_data/eta - frame_eta_ref", d_eta, MAX_FIELD_ANGLE, "rad"),
+        ("observed_data/zeta", np.abs(np.asarray(od["zeta"].values)), MAX_FIELD_ANGLE, "rad"),
+        ("constant_data/sigma_eta", np.asarray(cd["sigma_eta"].values), MAX_SIGMA, "rad"),
+        ("constant_data/sigma_zeta", np.asarray(cd["sigma_zeta"].values), MAX_SIGMA, "rad"),
+        ("constant_data/t - frame_t", np.abs(np.asarray(cd["t"].values) - np.asarray(cd["frame_t"].values)[frame]),
+         MAX_FRAME_OFFSET, "d"),
+    ]
+    for what, v, limit, unit in checks:
+        bad = v > limit
+        if np.any(bad):
+            raise FileFormatError(f"{name}: {what} reaches {v.max():.3g} {unit} for {int(bad.sum())} observations "
+                                  f"(at most {limit:g} {unit} is plausible: wrong units?)")
 
 
 def _check_var(ds, var, unit, name, group):

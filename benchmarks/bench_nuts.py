@@ -4,14 +4,14 @@ In one run, on the same problem at N ~ 75 and N ~ 300 stars (the default card, f
 linear model at G < 16, with ``scenario.n_g13`` scaled so that the expected number of
 stars is N): the whitened sampler (MAP + Laplace whitening, ``--warmup`` 100, no
 mass-matrix adaptation) and plain NumPyro NUTS (diagonal mass matrix, prior-only gauge,
-started at the data-only initial guess, ``--plain-warmup`` 500), 1 chain each,
+started at the data-only initial guess, ``--plain-warmup`` 200), 1 chain each,
 ``--draws`` 500; plain NUTS stops drawing once ``--plain-cap`` seconds (warm-up included; the
 warm-up always completes) have passed.
 Times exclude JIT compilation (measured separately); the whitened time includes the
 MAP and the whitening.  Min-ESS is the minimum bulk ESS over all free parameters.
 Run by hand:
 
-    python benchmarks/bench_nuts.py [--n 75 300] [--plain-cap 600]
+    python benchmarks/bench_nuts.py [--n 75 300] [--plain-cap 900]
 """
 
 from __future__ import annotations
@@ -93,9 +93,9 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, nargs="+", default=[75, 300], help="target numbers of stars")
     ap.add_argument("--warmup", type=int, default=100)
-    ap.add_argument("--plain-warmup", type=int, default=500)
+    ap.add_argument("--plain-warmup", type=int, default=200)
     ap.add_argument("--draws", type=int, default=500)
-    ap.add_argument("--plain-cap", type=float, default=600.0, help="wall-clock cap on plain NUTS sampling [s]")
+    ap.add_argument("--plain-cap", type=float, default=900.0, help="wall-clock cap on plain NUTS sampling [s]")
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
     import os

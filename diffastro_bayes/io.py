@@ -7,6 +7,12 @@ traceback.  Outputs are written atomically: a temporary file in the target direc
 that replaces the target with ``os.replace`` only once it is complete, so a failed
 write leaves no partial file and an existing output untouched.  Inputs are only
 ever opened for reading.
+
+Known limit: a file whose bytes were damaged in place (random bit flips in the HDF5
+metadata, as opposed to a truncated or foreign file) can make the HDF5 library itself
+loop while reading an attribute; this cannot be interrupted from Python.  HDF5's
+metadata checksums (``libver="latest"``) would turn that into an error, but
+``DataTree.to_netcdf`` does not pass file-access options through to h5py.
 """
 
 from __future__ import annotations

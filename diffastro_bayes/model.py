@@ -41,9 +41,6 @@ LOGLIK_DRAWS = 200
 chain) get a pointwise ``log_likelihood`` in the fit files: ``2 n_obs`` values per draw
 would otherwise make files of hundreds of MB.  ``log_prior`` covers every draw."""
 
-BLOCKS = ("eta0", "zeta0", "pm_eta", "pm_zeta", "parallax", "plate", "plate_quad", "cal_al", "cal_ac")
-"""Latent blocks, in the fit's names (``plate``/``plate_quad``: frames 1.. only)."""
-
 
 class ElementPrior(dist.Distribution):
     """Independent priors per element with the semantics of :func:`solver.prior_vectors`.

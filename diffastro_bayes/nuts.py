@@ -16,7 +16,7 @@ Three samplers (``nuts.preconditioner`` in the card, ``--preconditioner`` on the
     approximation.  Dense algebra: memory ~ 3 n_params^2 doubles (fine to ~5000).
 ``dense_mass``
     The same reparameterisation onto the constraint surface, Jacobi-scaled but not
-    whitened (``L = diag(d) Q``), started at the MAP (plus unit jitter), with NumPyro's
+    whitened (``L = diag(d) Q``), started at the MAP (jitter 0.1 in the scaled units), with NumPyro's
     dense mass-matrix adaptation during warm-up.
 ``plain``
     NumPyro NUTS on :func:`model.plate_model` as it stands (diagonal mass matrix), with
@@ -39,10 +39,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import numpyro
-import numpyro.distributions as dist
 import scipy.linalg as sla
 import xarray as xr
-from numpyro.distributions import constraints
 from numpyro.infer.hmc import hmc
 from numpyro.infer.util import potential_energy
 
@@ -50,8 +48,7 @@ from . import __version__, cards, fit, model, solver
 from .plate import Layout, predict, residuals, unpack
 
 LOGLIK_DRAWS = model.LOGLIK_DRAWS
-
-
+"""Draws (over all chains) with a pointwise ``log_likelihood`` in the fit files."""
 
 # --- the constrained, whitened parameterisation ---------------------------------------------------
 
@@ -264,13 +261,15 @@ _SAMPLERS: dict = {}
 
 
 def get_sampler(lay: Layout, card: dict, preconditioner: str, chains: int, warmup: int, draws: int) -> Sampler:
-    """A cached :class:`Sampler` (its compiled code is reused by later fits of the same
-    shapes and settings; the last 4 are kept)."""
-    key = (lay, cards.dumps(card), preconditioner, chains, warmup, draws)
+    """A cached :class:`Sampler`: its compiled code (which depends on the shapes, the card,
+    the warm-up and draw counts, not on the number of chains) is reused by later fits;
+    the last 4 are kept."""
+    key = (lay, cards.dumps(card), preconditioner, chain_method(chains), warmup, draws)
     if key not in _SAMPLERS:
         while len(_SAMPLERS) >= 4:
             _SAMPLERS.pop(next(iter(_SAMPLERS)))
         _SAMPLERS[key] = Sampler(lay, card, preconditioner, chains, warmup, draws)
+    _SAMPLERS[key].chains = chains
     return _SAMPLERS[key]
 
 
@@ -322,15 +321,22 @@ def _where(da: xr.DataArray, fn) -> tuple[float, str]:
 
 
 def diagnostics(post: xr.Dataset, laplace_sd: dict) -> dict:
-    """Max R-hat, min bulk/tail ESS (with the parameter holding each), and per block the
-    median (min, max) over parameters of NUTS sd / Laplace sd."""
+    """Max R-hat (one chain: of its two halves), min bulk/tail ESS (with the parameter
+    holding each), and per block the median (min, max) over parameters of NUTS sd /
+    Laplace sd."""
     import arviz as az
 
     free = _free(post)
     out = {}
+    halves = free
+    if free.sizes["chain"] == 1:  # R-hat needs 2 chains: use the chain's two halves
+        h = free.sizes["draw"] // 2
+        halves = xr.Dataset({k: (v.dims, np.asarray(v.values)[:, : 2 * h].reshape((2, h) + v.shape[2:]))
+                             for k, v in free.data_vars.items()}, coords={k: c for k, c in free.coords.items()
+                                                                         if k not in ("chain", "draw")})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        rhat = az.rhat(free)
+        rhat = az.rhat(halves)
         ess_b = az.ess(free, method="bulk")
         ess_t = az.ess(free, method="tail")
     for key, ds, fn, pick in (("max_rhat", rhat, np.nanargmax, max), ("min_ess_bulk", ess_b, np.nanargmin, min),
@@ -367,7 +373,7 @@ def format_diagnostics(attrs: dict) -> str:
     return "\n".join(lines)
 
 
-def _sample_stats(extra: dict, coords_cd) -> xr.Dataset:
+def _sample_stats(extra: dict) -> xr.Dataset:
     n = extra["num_steps"]
     data = {"diverging": extra["diverging"].astype(bool), "tree_depth": (np.log2(np.maximum(n, 1)).astype(int) + 1),
             "n_steps": n.astype(np.int64), "energy": extra["energy"], "step_size": extra["adapt_state.step_size"],
@@ -392,6 +398,14 @@ def fit_nuts(sim_tree: xr.DataTree, card: dict, *, chains=None, warmup=None, dra
     progress : bool
         Progress bars and the printed diagnostics.
     seed : int
+
+    Notes
+    -----
+    R-hat needs more draws than ESS here: on the whitened, near-isotropic posterior NUTS
+    trajectories are antithetic for ``z`` (bulk ESS > draws) but mix ``z^2`` at about
+    half the rate (tail ESS ~ draws / 2), so with ~1400 parameters 4 x 500 draws give a
+    maximum (folded) R-hat ~1.015 even for an exactly Gaussian target, and 4 x 1000 draws
+    ~1.007.  For ``max R-hat <= 1.01`` use ``draws >= 1000``.
 
     Returns
     -------
@@ -433,7 +447,7 @@ def _tree(sim_tree, res, card, post_p, extra, times, pre, chains, warmup, draws,
     lay = res.layout
     coords = fit._coords(sim_tree, lay)
     post = fit.params_dataset(post_p, lay, coords, ("chain", "draw"))
-    stats = _sample_stats(extra, coords)
+    stats = _sample_stats(extra)
     gauge_desc = "; ".join(res.constraints.names) if res.constraints.names else "none (prior-only regularisation)"
     attrs = {"method": "nuts", "inference_library": f"numpyro {numpyro.__version__} NUTS", "preconditioner": pre,
              "chains": chains, "warmup": warmup, "draws": draws, "chain_method": method,
@@ -469,9 +483,10 @@ def _tree(sim_tree, res, card, post_p, extra, times, pre, chains, warmup, draws,
 
 # --- simulation-based calibration ---------------------------------------------------------------
 
-SBC_SCENARIO = {"scan": {"n_transits": 4}, "scenario": {"gmag_max": 15.0}}
-"""The small scenario ``diffastro sbc`` uses when no card is given (~150 stars, 32 frames,
-full linear model with calibration: ~1400 parameters)."""
+SBC_SCENARIO = {"scan": {"n_transits": 4, "n_columns": 4}, "scenario": {"gmag_max": 14.0}}
+"""The small scenario ``diffastro sbc`` uses when no card is given: the full linear model
+with calibration, 4 transits x 4 columns (16 frames), G < 14 (~95 stars, ~760
+parameters, 70 gauge constraints)."""
 
 
 class SBCError(ValueError):
@@ -714,7 +729,7 @@ def add_cli(sub):
                        "simulate data with the plate model on one simulated observation geometry, fit (MAP + "
                        "whitened NUTS), and test the ranks of the truths within the posterior draws for uniformity "
                        "(chi-square per parameter, Bonferroni, p > 0.01). Without a card, a small scenario is used "
-                       "(scan.n_transits = 4, scenario.gmag_max = 15).")
+                       "(scan.n_transits = 4, scan.n_columns = 4, scenario.gmag_max = 14).")
     s.add_argument("card", nargs="?", default=None, help="model card (default: the small SBC scenario)")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a card entry (repeatable)")
     s.add_argument("--n-sims", type=int, default=100, help="simulated data sets (default 100)")

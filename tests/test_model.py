@@ -160,12 +160,13 @@ def test_log_helpers_match_model(toy):
     """pointwise_log_likelihood + log_prior_blocks sum to the model's log density."""
     tree, card, res = toy
     lay = res.layout
-    ll_e, ll_z = model.pointwise_log_likelihood(res.params, res.data)
-    lp = model.log_prior_blocks(res.params, lay, res.prior)
+    ll_e, ll_z = jax.jit(model.pointwise_log_likelihood)(res.params, res.data)
+    lp = jax.jit(lambda p: model.log_prior_blocks(p, lay, res.prior))(res.params)
     assert set(lp) == {"eta0", "zeta0", "pm_eta", "pm_zeta", "plate"}
     assert lp["eta0"] == 0.0  # flat
     total = float(jnp.sum(ll_e) + jnp.sum(ll_z) + sum(lp.values()))
-    assert total == pytest.approx(float(model.log_joint(res.theta_s, res.theta_g, res.data, lay, card)), rel=1e-12)
+    joint = jax.jit(lambda ts, tg: model.log_joint(ts, tg, res.data, lay, card))
+    assert total == pytest.approx(float(joint(res.theta_s, res.theta_g)), rel=1e-12)
 
 
 def test_element_prior_sampling_and_flat_refusal():

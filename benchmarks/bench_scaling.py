@@ -1,0 +1,160 @@
+"""Scaling benchmark: simulate + MAP wall time and peak memory against the number of
+stars and the length of the EPSL (issue 6, item 5).
+
+    python benchmarks/bench_scaling.py                       # N = 100, 300, 1000, 3000; 1, 7, 28 days
+    python benchmarks/bench_scaling.py --stars 100 300 1000 --days 1 7 --json out.json
+
+Every size runs in a fresh subprocess (the default card: full linear model with
+proper motions and the 576-coefficient calibration, G 10..16).  The star count is set
+through ``scenario.n_g13`` (N / 312 times the paper's 37: the default card's expected
+312 stars); the days through ``scan.n_transits = 8 * days`` (4 transits per 6-hour
+revolution pair).  Stars are varied at 1 day, days at N = 300.
+
+Columns: simulate and MAP wall time of the first call (JIT compilation included),
+``MAP warm`` the same MAP again in the same process (no compilation), its breakdown
+(gauge analysis, Gauss-Newton steps, final normal matrix + factorisation, rank check,
+Laplace covariance; the rest is set-up) and the peak resident memory of the process
+(``resource.getrusage(RUSAGE_SELF).ru_maxrss``; tracemalloc does not see XLA's
+buffers).  ``MAP`` here is ``fit.solve_map`` (MAP + Laplace covariance), not the fit
+file's Laplace draws.  The growth exponents are least-squares slopes of log(quantity)
+against log(N) (or log(days)) over the sizes that ran.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+N_DEFAULT = 312.0  # expected stars of the default card (G 10..16, n_g13 = 37)
+
+CHILD = r"""
+import json, resource, sys, time
+import jax
+from diffastro_bayes import cards, fit, gauge, simulate, solver
+
+n_stars, days, seed = float(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
+card = cards.card_from_dict({"scenario": {"n_g13": 37.0 * n_stars / %(N_DEFAULT)r}, "scan": {"n_transits": 8 * days}})
+
+phase = {}
+def timed(mod, name, key):
+    f = getattr(mod, name)
+    def wrapper(*a, **k):
+        t = time.perf_counter()
+        out = jax.block_until_ready(f(*a, **k))
+        phase[key] = phase.get(key, 0.0) + time.perf_counter() - t
+        return out
+    setattr(mod, name, wrapper)
+
+t0 = time.perf_counter()
+sim = simulate.simulate(card, seed=seed)
+t1 = time.perf_counter()
+res = fit.solve_map(sim, card)
+t2 = time.perf_counter()
+rss_first = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+for mod, name, key in ((gauge, "analyse", "gauge"), (solver, "gn_step", "gn"), (solver, "factorize", "factorize"),
+                       (fit, "_check_rank", "rank"), (solver, "covariance", "covariance")):
+    timed(mod, name, key)
+t3 = time.perf_counter()
+res2 = fit.solve_map(sim, card)
+t4 = time.perf_counter()
+print("RESULT " + json.dumps({
+    "n_target": n_stars, "days": days, "n_src": int(sim["constant_data"].sizes["source"]),
+    "n_obs": int(sim["observed_data"].sizes["obs"]), "n_frame": int(sim["constant_data"].sizes["frame"]),
+    "n_global": int(res.layout.n_global), "n_constraints": len(res.constraints.names), "n_iter": int(res.n_iter),
+    "simulate_s": t1 - t0, "map_s": t2 - t1, "map_warm_s": t4 - t3, "phases_warm_s": phase,
+    "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, "rss_after_first_map_mib": rss_first / 1024.0,
+}))
+""" % {"N_DEFAULT": N_DEFAULT}
+
+
+def run_one(n_stars, days, seed, timeout):
+    t0 = time.perf_counter()
+    try:
+        proc = subprocess.run([sys.executable, "-c", CHILD, str(n_stars), str(days), str(seed)],
+                              capture_output=True, text=True, timeout=timeout, env=dict(os.environ))
+    except subprocess.TimeoutExpired:
+        return {"n_target": n_stars, "days": days, "error": f"timeout after {timeout:.0f} s"}
+    for line in proc.stdout.splitlines():
+        if line.startswith("RESULT "):
+            out = json.loads(line[7:])
+            out["process_s"] = time.perf_counter() - t0
+            return out
+    tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
+    return {"n_target": n_stars, "days": days, "error": f"exit {proc.returncode}: {tail[0][:200]}"}
+
+
+def slope(x, y):
+    x, y = np.log(np.asarray(x, float)), np.log(np.asarray(y, float))
+    if len(x) < 2:
+        return float("nan")
+    return float(np.polyfit(x, y, 1)[0])
+
+
+def table(rows):
+    head = ("| N target | days | stars | obs | frames | G | GN it | simulate [s] | MAP [s] | MAP warm [s] | "
+            "gauge / GN / fact / rank / cov [s] | peak RSS [MiB] |")
+    lines = [head, "|" + "|".join(["---"] * (head.count("|") - 1)) + "|"]
+    for r in rows:
+        if "error" in r:
+            lines.append(f"| {r['n_target']:.0f} | {r['days']} | {r['error']} |" + " |" * 10)
+            continue
+        p = r["phases_warm_s"]
+        ph = " / ".join(f"{p.get(k, 0.0):.1f}" for k in ("gauge", "gn", "factorize", "rank", "covariance"))
+        lines.append(f"| {r['n_target']:.0f} | {r['days']} | {r['n_src']} | {r['n_obs']} | {r['n_frame']} | "
+                     f"{r['n_global']} | {r['n_iter']} | {r['simulate_s']:.1f} | {r['map_s']:.1f} | "
+                     f"{r['map_warm_s']:.1f} | {ph} | {r['peak_rss_mib']:.0f} |")
+    return "\n".join(lines)
+
+
+def exponents(rows, key_x):
+    ok = [r for r in rows if "error" not in r]
+    if len(ok) < 2:
+        return "too few sizes for an exponent"
+    xs = [r[key_x] for r in ok]
+    parts = []
+    for label, key in (("simulate", "simulate_s"), ("MAP", "map_s"), ("MAP warm", "map_warm_s"),
+                       ("peak RSS", "peak_rss_mib")):
+        parts.append(f"{label} ~ {key_x.replace('n_src', 'N')}^{slope(xs, [r[key] for r in ok]):.2f}")
+    gn = [r["phases_warm_s"].get("gn", np.nan) for r in ok]
+    if all(np.isfinite(gn)) and min(gn) > 0:
+        parts.append(f"GN steps ~ ^{slope(xs, gn):.2f}")
+    return "; ".join(parts)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--stars", type=float, nargs="*", default=[100, 300, 1000, 3000], help="star counts at 1 day")
+    p.add_argument("--days", type=int, nargs="*", default=[1, 7, 28], help="EPSL days at --day-stars stars")
+    p.add_argument("--day-stars", type=float, default=300, help="stars for the days series (default 300)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--timeout", type=float, default=3600, help="seconds per size")
+    p.add_argument("--json", default=None, help="also write the raw results here")
+    args = p.parse_args(argv)
+
+    stars_rows, days_rows = [], []
+    for n in args.stars:
+        r = run_one(n, 1, args.seed, args.timeout)
+        print(json.dumps(r), file=sys.stderr, flush=True)
+        stars_rows.append(r)
+    for d in args.days:
+        hit = [r for r in stars_rows if r.get("days") == d and abs(r["n_target"] - args.day_stars) < 1e-9]
+        r = hit[0] if hit else run_one(args.day_stars, d, args.seed, args.timeout)
+        if not hit:
+            print(json.dumps(r), file=sys.stderr, flush=True)
+        days_rows.append(r)
+    print(f"## Stars (1 day of EPSL)\n\n{table(stars_rows)}\n\nGrowth in N: {exponents(stars_rows, 'n_src')}\n")
+    print(f"## Days (N = {args.day_stars:.0f})\n\n{table(days_rows)}\n\nGrowth in days: {exponents(days_rows, 'days')}\n")
+    print(f"(cpus: {len(os.sched_getaffinity(0))}, load average at the end {os.getloadavg()[0]:.1f})")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"stars": stars_rows, "days": days_rows}, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()

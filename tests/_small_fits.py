@@ -1,0 +1,19 @@
+"""Fit trees of the shared small simulation (``conftest.small_sim``), built once per
+test session and shared by test_report, test_forecast and test_sensitivity."""
+
+from __future__ import annotations
+
+N_DRAWS = 200
+"""Laplace draws in the small fit tree: the number of draws with a pointwise log
+likelihood in the fit files (:data:`nuts.LOGLIK_DRAWS`), so every group has the same draws."""
+
+_CACHE: dict = {}
+
+
+def fit_tree(sim, res):
+    key = (id(sim), id(res))
+    if key not in _CACHE:
+        from diffastro_bayes import fit
+
+        _CACHE[key] = fit.fit_tree(sim, res, n_draws=N_DRAWS, seed=0)
+    return _CACHE[key]

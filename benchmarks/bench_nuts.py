@@ -69,6 +69,19 @@ def run(n_stars, args):
           f"({args.warmup} + {theta.shape[1]}), tree depth {depth_w:.1f}, {int(extra['diverging'].sum())} divergences, "
           f"min ESS {ess_w:.0f} ({where_w}) -> {ess_w / t_w:.2f} min-ESS/s (CPU {ess_w / c_w:.2f}/s)")
 
+    if args.dense:  # the same reparameterisation, Jacobi-scaled only, dense-mass adaptation
+        d = nuts.Sampler(lay, card, "dense_mass", 1, args.dense_warmup, args.draws)
+        t_jit_d = d.compile(res)
+        theta_d, extra_d, td = d.run(res, seed=1)
+        t_d = t_map + td["setup_s"] + td["sampling_s"]
+        ess_d, where_d = min_ess(lay, theta_d)
+        depth_d = np.mean(np.log2(np.maximum(extra_d["num_steps"], 1)).astype(int) + 1)
+        print(f"dense:    JIT {t_jit_d:.1f} s; sampling {td['sampling_s']:.1f} s ({args.dense_warmup} + "
+              f"{theta_d.shape[1]}), tree depth {depth_d:.1f}, {int(extra_d['diverging'].sum())} divergences, "
+              f"min ESS {ess_d:.0f} ({where_d}) -> {ess_d / t_d:.2f} min-ESS/s; whitened / dense "
+              f"{(ess_w / t_w) / (ess_d / t_d):.1f}x")
+    if args.no_plain:
+        return ess_w / t_w, float("nan")
     pcard = copy.deepcopy(card)
     pcard["gauge"]["mode"] = "prior"
     res_p = fit.solve_map(sim, cards.validate(pcard))
@@ -97,6 +110,9 @@ def main():
     ap.add_argument("--draws", type=int, default=500)
     ap.add_argument("--plain-cap", type=float, default=900.0, help="wall-clock cap on plain NUTS sampling [s]")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--dense", action="store_true", help="also time the dense-mass sampler")
+    ap.add_argument("--dense-warmup", type=int, default=300, help="warm-up of the dense-mass sampler")
+    ap.add_argument("--no-plain", action="store_true", help="skip plain NUTS")
     args = ap.parse_args()
     import os
 

@@ -12,8 +12,10 @@ revolution pair).  Stars are varied at 1 day, days at N = 300.
 
 Columns: simulate and MAP wall time of the first call (JIT compilation included),
 ``MAP warm`` the same MAP again in the same process (no compilation), its breakdown
-(gauge analysis, Gauss-Newton steps, final normal matrix + factorisation, rank check,
-Laplace covariance; the rest is set-up) and the peak resident memory of the process
+(gauge analysis, Gauss-Newton steps (each with its factorisation), a separate final
+factorisation (only for Student-t / Laplace terms; a Gaussian fit reuses the last
+step's), rank check, Laplace covariance; the rest is the initial normal matrix and
+set-up) and the peak resident memory of the process
 (``resource.getrusage(RUSAGE_SELF).ru_maxrss``; tracemalloc does not see XLA's
 buffers).  ``MAP`` here is ``fit.solve_map`` (MAP + Laplace covariance), not the fit
 file's Laplace draws.  The growth exponents are least-squares slopes of log(quantity)
@@ -57,7 +59,7 @@ t1 = time.perf_counter()
 res = fit.solve_map(sim, card)
 t2 = time.perf_counter()
 rss_first = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-for mod, name, key in ((gauge, "analyse", "gauge"), (solver, "gn_step", "gn"), (solver, "factorize", "factorize"),
+for mod, name, key in ((gauge, "analyse", "gauge"), (solver, "gn_step_factor", "gn"), (solver, "factorize", "factorize"),
                        (fit, "_check_rank", "rank"), (solver, "covariance", "covariance")):
     timed(mod, name, key)
 t3 = time.perf_counter()

@@ -135,6 +135,10 @@ def initial_guess(lay: Layout, data: PlateData):
 # --- MAP ------------------------------------------------------------------------------------
 
 
+NON_GAUSSIAN_PRIORS = (solver.FAMILY_CODE["student_t"], solver.FAMILY_CODE["laplace"])
+"""Prior families whose IRLS curvature differs from their Fisher curvature."""
+
+
 def solve_map(tree: xr.DataTree, card: dict | None = None, *, progress: bool = False) -> MapResult:
     """MAP of the plate model and its Laplace covariance, for an observation DataTree."""
     card = card if card is not None else recorded_card(tree)
@@ -159,7 +163,8 @@ def solve_map(tree: xr.DataTree, card: dict | None = None, *, progress: bool = F
     it = 0
     bar = _progress(progress, card["solver"]["max_iter"], "Gauss-Newton")
     for it in range(1, card["solver"]["max_iter"] + 1):
-        theta_s, theta_g, step, _ = solver.gn_step(lay, theta_s, theta_g, data, idx, prior, cons.arrays(), t_df=t_df)
+        theta_s, theta_g, step, _, fac = solver.gn_step_factor(lay, theta_s, theta_g, data, idx, prior, cons.arrays(),
+                                                               t_df=t_df)
         step = float(step)
         if bar is not None:
             bar.update(1)
@@ -176,8 +181,14 @@ def solve_map(tree: xr.DataTree, card: dict | None = None, *, progress: bool = F
     if not converged:
         warnings.warn(f"Gauss-Newton did not reach {card['solver']['tol_uas']} uas in {it} iterations "
                       f"(last step {step / C.UAS2RAD:.3g} uas)", RuntimeWarning, stacklevel=2)
-    nm = solver.normal_at(lay, theta_s, theta_g, data, idx, prior, t_df=t_df, fisher=True, with_prior=True)
-    fac, _ = solver.factorize(nm, cons.arrays())
+    # the Laplace covariance needs the Fisher matrix at the MAP: for a Gaussian likelihood
+    # with normal/flat priors the last step's normal equations are that matrix, at a
+    # point whose predictions differ from the MAP's by less than solver.tol_uas
+    gaussian = t_df is None and not bool(np.any(np.isin(np.asarray(prior.kind_s), NON_GAUSSIAN_PRIORS))) \
+        and not bool(np.any(np.isin(np.asarray(prior.kind_g), NON_GAUSSIAN_PRIORS)))
+    if not (gaussian and converged):
+        nm = solver.normal_at(lay, theta_s, theta_g, data, idx, prior, t_df=t_df, fisher=True, with_prior=True)
+        fac, _ = solver.factorize(nm, cons.arrays())
     _check_rank(fac, lay, cons)
     cov_s, cov_g = solver.covariance(fac, lay.n_global)
     return MapResult(lay, data, idx, prior, cons, theta_s, theta_g, cov_s, cov_g, it, converged,

@@ -39,8 +39,9 @@ posterior proper (prior-only regularisation; slow to sample, for comparison).
 
 from __future__ import annotations
 
-import numpy as np
 import jax.numpy as jnp
+import numpy as np
+import scipy.linalg as sla
 
 from .plate import Layout, PlateData
 from .solver import Constraints, UnderdeterminedError
@@ -122,12 +123,15 @@ def null_space(nm, threshold: float = NULL_THRESHOLD):
     Dt = D * ds[:, :, None] * ds[:, None, :]
     Bt = B * ds[:, :, None] * dg[None, None, :]
     W = np.linalg.solve(Dt, Bt)
-    Sc = Gg * dg[:, None] * dg[None, :] - np.einsum("sik,sil->kl", Bt, W)
-    ev, V = np.linalg.eigh(0.5 * (Sc + Sc.T))
+    S, ns, G = Bt.shape
+    # sum_s Bt_s^T W_s as one BLAS product (np.einsum would loop in C without BLAS)
+    Sc = Gg * dg[:, None] * dg[None, :] - Bt.reshape(S * ns, G).T @ W.reshape(S * ns, G)
+    Sc = 0.5 * (Sc + Sc.T)
+    ev = sla.eigvalsh(Sc)  # all eigenvalues (cheap), eigenvectors only of the null ones
     rel = ev / ev[-1]
     k = int(np.sum(rel < threshold))
-    Ng = V[:, :k].T
-    Ns = -np.einsum("sik,nk->nsi", W, Ng)
+    Ng = sla.eigh(Sc, subset_by_index=(0, k - 1))[1].T if k else np.zeros((0, G))
+    Ns = -(W.reshape(S * ns, G) @ Ng.T).T.reshape(k, S, ns)
     return rel, Ns, Ng, ds, dg
 
 

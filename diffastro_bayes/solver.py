@@ -254,7 +254,10 @@ def factorize(nm: Normal, cons: Constraints) -> Factor:
     Cs, Cg = Cs / norm[:, None, None], Cg / norm[:, None]
     Lc = jnp.linalg.cholesky(Dt)
     U = jnp.concatenate([Bt, jnp.transpose(Cs, (1, 2, 0))], axis=2)  # (S, ns, G+K)
-    W = jax.scipy.linalg.solve_triangular(Lc, U, lower=True)  # L^{-1} U
+    # L^{-1} U as a batched product with the explicit (ns x ns) inverse factors: XLA's
+    # batched triangular solve with G+K right-hand sides is ~10x slower on CPU
+    Linv = jax.scipy.linalg.solve_triangular(Lc, jnp.broadcast_to(jnp.eye(ns), (S, ns, ns)), lower=True)
+    W = jnp.einsum("sij,sjk->sik", Linv, U)
     K = Cg.shape[0]
     top = jnp.concatenate([Gt, Cg.T], axis=1)
     bot = jnp.concatenate([Cg, jnp.zeros((K, K))], axis=1)
@@ -298,6 +301,14 @@ class State(NamedTuple):
 @functools.partial(jax.jit, static_argnames=("lay", "t_df"))
 def gn_step(lay: Layout, theta_s, theta_g, data, idx, prior, cons, t_df=None):
     """One (IRLS-)Gauss-Newton step; returns the new state, max |obs change| [rad], objective."""
+    return gn_step_factor(lay, theta_s, theta_g, data, idx, prior, cons, t_df)[:4]
+
+
+@functools.partial(jax.jit, static_argnames=("lay", "t_df"))
+def gn_step_factor(lay: Layout, theta_s, theta_g, data, idx, prior, cons, t_df=None):
+    """:func:`gn_step`, also returning the factorisation of the step's normal equations
+    (at the step's starting point): for a Gaussian likelihood with normal or flat priors
+    it is the Fisher matrix the Laplace covariance needs."""
     r, Js, Jg = linearize(lay, theta_s, theta_g, data, idx)
     w, _ = _obs_weights(r, t_df)
     nm = add_prior(assemble(lay, r, Js, Jg, idx, w), theta_s, theta_g, prior, fisher=False)
@@ -310,7 +321,7 @@ def gn_step(lay: Layout, theta_s, theta_g, data, idx, prior, cons, t_df=None):
     sig = jnp.stack([data.sigma_eta, data.sigma_zeta], -1)
     dz_g = jnp.concatenate([dg, jnp.zeros(1)])[idx.gidx]
     dpred = (jnp.einsum("oki,oi->ok", Js, ds[idx.src]) + jnp.einsum("oki,oi->ok", Jg, dz_g)) * sig
-    return theta_s + ds, theta_g + dg, jnp.max(jnp.abs(dpred)), jnp.max(jnp.abs(ds[:, :2]))
+    return theta_s + ds, theta_g + dg, jnp.max(jnp.abs(dpred)), jnp.max(jnp.abs(ds[:, :2])), fac
 
 
 @functools.partial(jax.jit, static_argnames=("lay", "t_df", "fisher"))

@@ -5,6 +5,8 @@
 #     text_representation:
 #       extension: .py
 #       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.7
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -41,17 +43,19 @@ from diffastro_bayes import cards, fit, io, sensitivity, simulate
 SMALL = os.environ.get("DIFFASTRO_NB_SMALL", "0") == "1"
 OVERRIDES = {"scan": {"n_transits": 4}, "scenario": {"gmag_max": 14.0}, "solver": {"n_draws": 200}} if SMALL else {}
 SEED = 1
-card = cards.load_card("default", OVERRIDES)
-# the quickstart's simulation and MAP fit when DIFFASTRO_NB_CACHE holds them, else made here
+# the default card's proper-motion prior is weakly informative (1000 mas/yr); here we use
+# the population prior of the paper's cards (47 mas/yr, the rms of the field's motions),
+# which the data of 24 h do not overwhelm for faint stars
+POPULATION_PRIOR = {"priors": {"pm": {"scale": 47.0}}}
+card = cards.load_card("default", {**OVERRIDES, **POPULATION_PRIOR})
+# the quickstart's simulation when DIFFASTRO_NB_CACHE holds it, else made here; the fit
+# is made here (the quickstart's uses the default card's prior)
 cache = Path(os.environ.get("DIFFASTRO_NB_CACHE", "/nonexistent"))
 tag = f"{'small' if SMALL else 'full'}_seed{SEED}"
-sim_file, fit_file = cache / f"sim_{tag}.nc", cache / f"fit_{tag}.nc"
+sim_file = cache / f"sim_{tag}.nc"
 sim = io.read_tree(sim_file) if sim_file.exists() else simulate.simulate(card, seed=SEED)
-if fit_file.exists():
-    tree, res = io.read_tree(fit_file), None
-else:
-    res = fit.solve_map(sim, card)
-    tree = fit.fit_tree(sim, res, seed=SEED)
+res = fit.solve_map(sim, card)
+tree = fit.fit_tree(sim, res, seed=SEED)
 print("groups in the fit file:", sorted(tree.children))
 
 # %% [markdown]

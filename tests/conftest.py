@@ -1,4 +1,4 @@
-"""Shared fixtures: one small and one default-size simulation per test session."""
+"""Shared fixtures: one tiny, one small and one default-size simulation per test session."""
 
 from __future__ import annotations
 
@@ -10,6 +10,13 @@ from diffastro_bayes import cards, fit, simulate
 
 SMALL = {"scan": {"n_transits": 4}, "scenario": {"gmag_max": 15.0}}
 """A reduced full-model scenario: 4 transits (32 frames), G < 15 (~150 stars)."""
+
+
+TINY = {"scan": {"n_transits": 4, "n_columns": 4}, "scenario": {"gmag_max": 14.0}}
+"""The smallest full-model scenario: 4 transits x 4 columns (16 frames), G < 14 (~95
+stars), for validation, fuzzing and sweeps."""
+TINY_SET = ["--set", "scan.n_transits=4", "--set", "scan.n_columns=4", "--set", "scenario.gmag_max=14.0"]
+"""The same as ``diffastro`` command-line overrides."""
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -31,6 +38,17 @@ def small_sim(small_card):
 @pytest.fixture(scope="session")
 def small_map(small_sim, small_card):
     return fit.solve_map(small_sim, small_card)
+
+
+@pytest.fixture(scope="session")
+def tiny_card():
+    return cards.card_from_dict(TINY)
+
+
+@pytest.fixture(scope="session")
+def tiny_sim(tiny_card):
+    """Seed 0; tests copy it before changing anything."""
+    return simulate.simulate(tiny_card, seed=0)
 
 
 @pytest.fixture(scope="session")

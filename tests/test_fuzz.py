@@ -31,7 +31,8 @@ from diffastro_bayes.cli import _user_errors
 from diffastro_bayes.constants import DEG2RAD
 from diffastro_bayes.plate import data_from, layout_from
 
-SMALL = {"scan": {"n_transits": 4, "n_columns": 4}, "scenario": {"gmag_max": 14.0}}
+from conftest import TINY as SMALL
+
 SEED = 0
 
 _N = int(os.environ.get("DIFFASTRO_FUZZ_EXAMPLES", "0"))
@@ -308,13 +309,13 @@ def test_catalogue_errors_are_catalogue_errors(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def small_card():
-    return cards.card_from_dict(SMALL)
+def small_card(tiny_card):
+    return tiny_card
 
 
 @pytest.fixture(scope="module")
-def sim_tree(small_card):
-    return simulate.simulate(small_card, seed=SEED)
+def sim_tree(tiny_sim):
+    return tiny_sim
 
 
 @pytest.fixture(scope="module")

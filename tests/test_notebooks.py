@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
-nbformat = pytest.importorskip("nbformat")
-nbclient = pytest.importorskip("nbclient")
-jupytext = pytest.importorskip("jupytext")
+import jupytext  # the test extra installs these: a missing one is an error, not a skip
+import nbclient
+import nbformat
 
 NB_DIR = Path(__file__).resolve().parent.parent / "notebooks"
 ORDER = ["quickstart", "posterior_uncertainty", "prior_sensitivity"]  # the quickstart writes the shared simulation

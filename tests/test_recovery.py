@@ -1,5 +1,18 @@
 """Truth recovery on the default card over 20 seeds (the frame-solution issue's
-acceptance test; slow: run with ``pytest -m slow tests/test_recovery.py``)."""
+acceptance test; slow, ~10 min: ``pytest -m slow tests/test_recovery.py -s``).
+
+z = (posterior mean - truth in the fit's gauge) / posterior sd over all free latent
+parameters: mean within +-0.05, sd within 0.95..1.05; normalised residual sd within
+0.93..1.05 in AL and AC.  Measured 2026-12-13: z mean +0.040, sd 1.015 (45008 values);
+residual sd AL 0.961..0.985, AC 0.964..0.983.
+
+The default card's proper-motion prior is weakly informative (1000 mas/yr), so every
+parameter is fixed by the data.  With the population prior of the paper's cards
+(normal, 47 mas/yr: ``--set priors.pm.scale=47``) the same run gives z mean +0.056, sd
+1.088: that prior is informative for faint stars over 24 h and the synthetic field's
+motions are lognormal, not normal, so z-scores against one field's fixed truth are not
+calibrated (docs/gauge.md, "Priors, the gauge and z-scores").
+"""
 
 import numpy as np
 import pytest
@@ -11,6 +24,7 @@ from diffastro_bayes.plate import residuals
 @pytest.mark.slow
 def test_default_card_z_scores_over_20_seeds():
     card = cards.load_card("default")
+    assert card["priors"]["pm"]["scale"] >= 1000.0  # the premise of the criterion (module doc)
     z_all, norm = [], []
     for seed in range(20):
         sim = simulate.simulate(card, seed=seed)
@@ -24,7 +38,10 @@ def test_default_card_z_scores_over_20_seeds():
         re, rz = residuals(res.params, res.data)
         norm.append((np.std(re / res.data.sigma_eta), np.std(rz / res.data.sigma_zeta)))
     z = np.concatenate(z_all)
+    norm = np.array(norm)
+    print(f"\ndefault card, 20 seeds: {z.size} free-parameter z-scores: mean {z.mean():+.4f}, sd {z.std():.4f}; "
+          f"normalised residual sd AL {norm[:, 0].min():.3f}..{norm[:, 0].max():.3f}, "
+          f"AC {norm[:, 1].min():.3f}..{norm[:, 1].max():.3f}")
+    assert np.all((0.93 < norm) & (norm < 1.05))
     assert abs(z.mean()) < 0.05
     assert 0.95 < z.std() < 1.05
-    norm = np.array(norm)
-    assert np.all((0.93 < norm) & (norm < 1.05))

@@ -17,21 +17,21 @@ from diffastro_bayes import cards, cli, fit, forecast, io, simulate, sweep
 from diffastro_bayes.plate import residuals
 from diffastro_bayes import constants as C
 
-SMALL = {"scan": {"n_transits": 4, "n_columns": 4}, "scenario": {"gmag_max": 14.0}}
-SMALL_SET = ["--set", "scan.n_transits=4", "--set", "scan.n_columns=4", "--set", "scenario.gmag_max=14.0"]
+
 BASE_SEED = 0
 BATCH = 5
 SEEDS = list(range(20))
 
 
 @pytest.fixture(scope="module")
-def card():
-    return cards.card_from_dict(SMALL)
+def card(tiny_card):
+    return tiny_card
 
 
 @pytest.fixture(scope="module")
-def sim(card):
-    return simulate.simulate(card, seed=BASE_SEED)
+def sim(tiny_sim):
+    assert tiny_sim.attrs["seed"] == BASE_SEED
+    return tiny_sim
 
 
 @pytest.fixture(scope="module")
@@ -139,16 +139,18 @@ def test_parse_seeds(text, expect):
     assert sweep.parse_seeds(text) == expect
 
 
-def test_cli_sweep(local, tmp_path, capsys):
+def test_cli_sweep(card, local, tmp_path, capsys):
     out = tmp_path / "sweep.nc"
-    rc = cli.main(["sweep", *SMALL_SET, "--seeds", "0:5", "--batch-size", str(BATCH), "--quiet", "--out", str(out)])
+    card_file = tmp_path / "tiny.toml"  # the very card of `local` (the CLI's default card has other priors)
+    card_file.write_text(cards.dumps(card))
+    rc = cli.main(["sweep", str(card_file), "--seeds", "0:5", "--batch-size", str(BATCH), "--quiet", "--out", str(out)])
     stdout, err = capsys.readouterr()
     assert rc == 0, err
     assert "5/5 converged" in stdout
     got = io.read_tree(out)
     # the first batch of the 20-seed sweep is the same computation
     xr.testing.assert_identical(got["point_estimate"], local["point_estimate"].isel(sweep=slice(0, 5)))
-    rc = cli.main(["sweep", *SMALL_SET, "--seeds", "0:5", "--batch-size", str(BATCH), "--dask", "--workers", "2",
+    rc = cli.main(["sweep", str(card_file), "--seeds", "0:5", "--batch-size", str(BATCH), "--dask", "--workers", "2",
                    "--quiet", "--out", str(tmp_path / "dask.nc")])
     stdout, err = capsys.readouterr()
     assert rc == 0, err

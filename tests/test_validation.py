@@ -22,8 +22,9 @@ from diffastro_bayes import cards, cli, io, scanning, simulate
 from diffastro_bayes.catalogue import load_catalogue, save_catalogue
 from diffastro_bayes.constants import MAS2RAD
 
-SMALL = {"scan": {"n_transits": 4, "n_columns": 4}, "scenario": {"gmag_max": 14.0}}
-SMALL_SET = ["--set", "scan.n_transits=4", "--set", "scan.n_columns=4", "--set", "scenario.gmag_max=14.0"]
+from conftest import TINY as SMALL
+from conftest import TINY_SET as SMALL_SET
+
 SEED = 0
 
 
@@ -53,13 +54,13 @@ def tmp_files(directory) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def small_card():
-    return cards.card_from_dict(SMALL)
+def small_card(tiny_card):
+    return tiny_card
 
 
 @pytest.fixture(scope="module")
-def sim_tree(small_card):
-    return simulate.simulate(small_card, seed=SEED)
+def sim_tree(tiny_sim):
+    return tiny_sim
 
 
 @pytest.fixture(scope="module")

@@ -309,19 +309,9 @@ def test_catalogue_errors_are_catalogue_errors(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def small_card(tiny_card):
-    return tiny_card
-
-
-@pytest.fixture(scope="module")
-def sim_tree(tiny_sim):
-    return tiny_sim
-
-
-@pytest.fixture(scope="module")
-def sim_bytes(sim_tree, tmp_path_factory):
+def sim_bytes(tiny_sim, tmp_path_factory):
     path = tmp_path_factory.mktemp("simfile") / "sim.nc"
-    io.write_tree(sim_tree, path)
+    io.write_tree(tiny_sim, path)
     return path.read_bytes()
 
 
@@ -420,21 +410,21 @@ def _same_shapes(a, b):
 
 @fuzz(30)
 @given(ops=tree_damage())
-def test_fuzz_observation_tree(ops, sim_tree, small_card):
-    tree = _apply(sim_tree, ops)
+def test_fuzz_observation_tree(ops, tiny_sim, tiny_card):
+    tree = _apply(tiny_sim, ops)
     try:
         io.validate_observations(tree, "fuzzed")
-        lay = layout_from(tree, small_card)
+        lay = layout_from(tree, tiny_card)
         fit.check_determined(lay, data_from(tree), np.asarray(tree["constant_data"]["source_id"].values))
     except USER_ERRORS as err:
         assert_one_line(err)
         return
-    if not _same_shapes(sim_tree, tree):
+    if not _same_shapes(tiny_sim, tree):
         return  # accepted with new shapes: a MAP would recompile (see module docstring)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            res = fit.solve_map(tree, small_card)
+            res = fit.solve_map(tree, tiny_card)
         except solver.UnderdeterminedError as err:
             assert_one_line(err)
             return

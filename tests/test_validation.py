@@ -54,19 +54,9 @@ def tmp_files(directory) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def small_card(tiny_card):
-    return tiny_card
-
-
-@pytest.fixture(scope="module")
-def sim_tree(tiny_sim):
-    return tiny_sim
-
-
-@pytest.fixture(scope="module")
-def sim_file(sim_tree, tmp_path_factory):
+def sim_file(tiny_sim, tmp_path_factory):
     path = tmp_path_factory.mktemp("sim") / "sim.nc"
-    io.write_tree(sim_tree, path)
+    io.write_tree(tiny_sim, path)
     return path
 
 
@@ -163,11 +153,11 @@ def test_extrapolation_flag_allows_faint_limit():
 
 
 @pytest.fixture(scope="module")
-def catalogue_file(small_card, tmp_path_factory):
+def catalogue_file(tiny_card, tmp_path_factory):
     """The small scenario's synthetic field written as a Gaia-style ECSV catalogue."""
-    law = scanning.build_scan(small_card)
+    law = scanning.build_scan(tiny_card)
     rng = np.random.default_rng(np.random.SeedSequence(SEED).spawn(3)[0])
-    cat = simulate.make_catalogue(small_card, law, rng)
+    cat = simulate.make_catalogue(tiny_card, law, rng)
     path = tmp_path_factory.mktemp("cat") / "field.ecsv"
     save_catalogue(cat, path)
     return path
@@ -355,8 +345,8 @@ OBS_CASES = [
 
 
 @pytest.mark.parametrize("name,edit,needle", OBS_CASES, ids=[c[0] for c in OBS_CASES])
-def test_bad_observation_file(name, edit, needle, sim_tree, tmp_path, capsys):
-    d = {k: v for k, v in _groups(sim_tree).items() if not k.startswith("/truth")}
+def test_bad_observation_file(name, edit, needle, tiny_sim, tmp_path, capsys):
+    d = {k: v for k, v in _groups(tiny_sim).items() if not k.startswith("/truth")}
     edit(d)
     path = tmp_path / f"{name}.nc"
     io.write_tree(xr.DataTree.from_dict(d), path)
@@ -380,8 +370,8 @@ def test_unreadable_observation_files(sim_file, tmp_path, capsys):
     assert not (tmp_path / "fit.nc").exists()
 
 
-def test_file_without_recorded_card(sim_tree, tmp_path, capsys):
-    d = _groups(sim_tree)
+def test_file_without_recorded_card(tiny_sim, tmp_path, capsys):
+    d = _groups(tiny_sim)
     d["/"].attrs.pop("card")
     path = tmp_path / "nocard.nc"
     io.write_tree(xr.DataTree.from_dict(d), path)
@@ -421,24 +411,24 @@ def _failing_to_netcdf(monkeypatch, exc):
     monkeypatch.setattr(xr.DataTree, "to_netcdf", broken)
 
 
-def test_failed_write_leaves_no_partial_file(sim_tree, tmp_path, monkeypatch):
+def test_failed_write_leaves_no_partial_file(tiny_sim, tmp_path, monkeypatch):
     target = tmp_path / "out.nc"
     _failing_to_netcdf(monkeypatch, OSError(errno.ENOSPC, "No space left on device"))
     with pytest.raises(io.OutputError, match="No space left on device.*unchanged"):
-        io.write_tree(sim_tree, target)
+        io.write_tree(tiny_sim, target)
     assert not target.exists() and not tmp_files(tmp_path)
     # an existing output survives a failed overwrite byte for byte
     monkeypatch.undo()
-    io.write_tree(sim_tree, target)
+    io.write_tree(tiny_sim, target)
     before = sha(target)
     _failing_to_netcdf(monkeypatch, OSError(errno.EIO, "Input/output error"))
     with pytest.raises(io.OutputError):
-        io.write_tree(sim_tree, target)
+        io.write_tree(tiny_sim, target)
     assert sha(target) == before and not tmp_files(tmp_path)
     # an interrupt mid-write: the temporary file goes, the interrupt propagates
     _failing_to_netcdf(monkeypatch, KeyboardInterrupt())
     with pytest.raises(KeyboardInterrupt):
-        io.write_tree(sim_tree, target)
+        io.write_tree(tiny_sim, target)
     assert sha(target) == before and not tmp_files(tmp_path)
 
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from diffastro_bayes import cards, fit, reference, simulate, solver
 from diffastro_bayes import constants as C
-from diffastro_bayes.plate import predict
+from diffastro_bayes.plate import join_global, predict, unpack
 
 
 def time_map(sim, card):
@@ -64,9 +64,7 @@ def time_adam(sim, card, res_prior, cap_s):
         p = guide.median(svi.get_params(state))
         ts = jnp.stack([p[k] for k in lay.star_names()], axis=1)
         parts = {k: p[model.site_name(k)] for k in ("plate", "cal_al", "cal_ac") if model.site_name(k) in p}
-        tg = model._join_global(lay, parts)
-        from diffastro_bayes.plate import unpack
-
+        tg = join_global(lay, parts)
         got = np.concatenate([np.asarray(a) for a in predict(unpack(lay, ts, tg), data)])
         err = np.max(np.abs(got - target)) / C.UAS2RAD
         el = time.perf_counter() - t0

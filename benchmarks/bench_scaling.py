@@ -12,10 +12,10 @@ revolution pair).  Stars are varied at 1 day, days at N = 300.
 
 Columns: simulate and MAP wall time of the first call (JIT compilation included),
 ``MAP warm`` the same MAP again in the same process (no compilation), its breakdown
-(gauge analysis, Gauss-Newton steps (each with its factorisation), a separate final
-factorisation (only for Student-t / Laplace terms; a Gaussian fit reuses the last
-step's), rank check, Laplace covariance; the rest is the initial normal matrix and
-set-up) and the peak resident memory of the process
+(gauge analysis, Gauss-Newton / chord steps, normal matrices built outside a step
+(the covariance's at the MAP, chord refactorisations), factorisations outside a step
+(the first step's, the covariance's), rank check, Laplace covariance; the rest is the
+initial linearisation and set-up) and the peak resident memory of the process
 (``resource.getrusage(RUSAGE_SELF).ru_maxrss``; tracemalloc does not see XLA's
 buffers).  ``MAP`` here is ``fit.solve_map`` (MAP + Laplace covariance), not the fit
 file's Laplace draws.  The growth exponents are least-squares slopes of log(quantity)
@@ -59,7 +59,8 @@ t1 = time.perf_counter()
 res = fit.solve_map(sim, card)
 t2 = time.perf_counter()
 rss_first = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-for mod, name, key in ((gauge, "analyse", "gauge"), (solver, "gn_step_factor", "gn"), (solver, "factorize", "factorize"),
+for mod, name, key in ((gauge, "analyse", "gauge"), (solver, "gn_step_factor", "gn"), (solver, "step_with", "gn"),
+                       (solver, "chord_step", "gn"), (solver, "normal_at", "normal"), (solver, "factorize", "factorize"),
                        (fit, "_check_rank", "rank"), (solver, "covariance", "covariance")):
     timed(mod, name, key)
 t3 = time.perf_counter()
@@ -100,14 +101,14 @@ def slope(x, y):
 
 def table(rows):
     head = ("| N target | days | stars | obs | frames | G | GN it | simulate [s] | MAP [s] | MAP warm [s] | "
-            "gauge / GN / fact / rank / cov [s] | peak RSS [MiB] |")
+            "gauge / GN / normal / fact / rank / cov [s] | peak RSS [MiB] |")
     lines = [head, "|" + "|".join(["---"] * (head.count("|") - 1)) + "|"]
     for r in rows:
         if "error" in r:
             lines.append(f"| {r['n_target']:.0f} | {r['days']} | {r['error']} |" + " |" * 10)
             continue
         p = r["phases_warm_s"]
-        ph = " / ".join(f"{p.get(k, 0.0):.1f}" for k in ("gauge", "gn", "factorize", "rank", "covariance"))
+        ph = " / ".join(f"{p.get(k, 0.0):.2f}" for k in ("gauge", "gn", "normal", "factorize", "rank", "covariance"))
         lines.append(f"| {r['n_target']:.0f} | {r['days']} | {r['n_src']} | {r['n_obs']} | {r['n_frame']} | "
                      f"{r['n_global']} | {r['n_iter']} | {r['simulate_s']:.1f} | {r['map_s']:.1f} | "
                      f"{r['map_warm_s']:.1f} | {ph} | {r['peak_rss_mib']:.0f} |")

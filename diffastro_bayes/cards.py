@@ -246,14 +246,30 @@ def parse_set(items: list[str] | None) -> dict:
             value = tomllib.loads(f"v = {raw.strip()}")["v"]
         except tomllib.TOMLDecodeError:
             value = raw.strip()  # bare strings need no quotes
-        node = out
-        parts = key.split(".")
-        for p in parts[:-1]:
-            node = node.setdefault(p, {})
-            if not isinstance(node, dict):
-                raise CardError(f"--set {item!r} conflicts with an earlier --set of {p!r}")
-        node[parts[-1]] = value
+        if not set_key(out, key, value):
+            raise CardError(f"--set {item!r} conflicts with an earlier --set")
     return out
+
+
+def set_key(tree: dict, key: str, value) -> bool:
+    """Set dotted ``key`` ("priors.pm.scale") in a nested dict, creating tables on the way;
+    False (nothing set) where a table on the way is already a value."""
+    node = tree
+    parts = key.split(".")
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+        if not isinstance(node, dict):
+            return False
+    node[parts[-1]] = value
+    return True
+
+
+def get_key(tree: dict, key: str):
+    """The value at dotted ``key`` of a nested dict (KeyError if absent)."""
+    node = tree
+    for p in key.split("."):
+        node = node[p]
+    return node
 
 
 def builtin_cards_dir() -> Path:

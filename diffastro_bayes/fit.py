@@ -149,7 +149,13 @@ def solve_map(tree: xr.DataTree, card: dict | None = None, *, progress: bool = F
     idx = solver.build_index(lay, data)
     prior = solver.prior_vectors(card, lay)
     theta_s, theta_g = initial_guess(lay, data)
-    nm0 = solver.normal_at(lay, theta_s, theta_g, data, idx, prior, fisher=True, with_prior=False)
+    t_df = card["model"]["student_t_df"] if card["model"]["likelihood"] == "student_t" else None
+    # Gaussian likelihood, normal/flat priors: the Gauss-Newton matrix is the Fisher matrix
+    gaussian = t_df is None and not bool(np.any(np.isin(np.asarray(prior.kind_s), NON_GAUSSIAN_PRIORS))) \
+        and not bool(np.any(np.isin(np.asarray(prior.kind_g), NON_GAUSSIAN_PRIORS)))
+    r, Js, Jg = solver.linearize(lay, theta_s, theta_g, data, idx)
+    nm_lik = solver.assemble_jit(lay, r, Js, Jg, idx, jnp.ones_like(r))
+    nm0 = nm_lik
     if lay.parallax:
         # within a day parallax is degenerate with proper motion star by star: it is
         # regularised by its prior, not by a gauge constraint (docs/gauge.md)
@@ -157,15 +163,27 @@ def solve_map(tree: xr.DataTree, card: dict | None = None, *, progress: bool = F
         curv = curv.at[:, : lay.ns - 1].set(0.0)
         nm0 = nm0._replace(D=nm0.D + curv[:, :, None] * jnp.eye(lay.ns)[None])
     cons, analysis = gauge.analyse(lay, card, nm0, np.asarray(theta_s[:, 0]), np.asarray(theta_s[:, 1]))
-    t_df = card["model"]["student_t_df"] if card["model"]["likelihood"] == "student_t" else None
+    ca = cons.arrays()
     tol = card["solver"]["tol_uas"] * C.UAS2RAD
-    converged, step = False, np.inf
+    converged, step, before = False, np.inf, np.inf
     it = 0
     bar = _progress(progress, card["solver"]["max_iter"], "Gauss-Newton")
     for it in range(1, card["solver"]["max_iter"] + 1):
-        theta_s, theta_g, step, _, fac = solver.gn_step_factor(lay, theta_s, theta_g, data, idx, prior, cons.arrays(),
-                                                               t_df=t_df)
-        step = float(step)
+        if gaussian and it == 1:
+            # a Gauss-Newton step from the gauge analysis' linearisation; then chord steps
+            # with its factorisation, refactorising only where a step fails to contract by 10
+            nm = solver.add_prior(nm_lik, theta_s, theta_g, prior, fisher=False)
+            fac, norm = solver.factorize(nm, ca)
+            theta_s, theta_g, new = solver.step_with(lay, theta_s, theta_g, data, idx, ca, fac, norm, Js, Jg,
+                                                     nm.gs, nm.gg)
+        elif gaussian:
+            if step > 0.1 * before:
+                nm = solver.normal_at(lay, theta_s, theta_g, data, idx, prior, fisher=True, with_prior=True)
+                fac, norm = solver.factorize(nm, ca)
+            theta_s, theta_g, new = solver.chord_step(lay, theta_s, theta_g, data, idx, prior, ca, fac, norm)
+        else:
+            theta_s, theta_g, new, _, _ = solver.gn_step_factor(lay, theta_s, theta_g, data, idx, prior, ca, t_df=t_df)
+        before, step = step, float(new)
         if bar is not None:
             bar.update(1)
             bar.set_postfix(step_uas=f"{step / C.UAS2RAD:.2e}")
@@ -181,14 +199,9 @@ def solve_map(tree: xr.DataTree, card: dict | None = None, *, progress: bool = F
     if not converged:
         warnings.warn(f"Gauss-Newton did not reach {card['solver']['tol_uas']} uas in {it} iterations "
                       f"(last step {step / C.UAS2RAD:.3g} uas)", RuntimeWarning, stacklevel=2)
-    # the Laplace covariance needs the Fisher matrix at the MAP: for a Gaussian likelihood
-    # with normal/flat priors the last step's normal equations are that matrix, at a
-    # point whose predictions differ from the MAP's by less than solver.tol_uas
-    gaussian = t_df is None and not bool(np.any(np.isin(np.asarray(prior.kind_s), NON_GAUSSIAN_PRIORS))) \
-        and not bool(np.any(np.isin(np.asarray(prior.kind_g), NON_GAUSSIAN_PRIORS)))
-    if not (gaussian and converged):
-        nm = solver.normal_at(lay, theta_s, theta_g, data, idx, prior, t_df=t_df, fisher=True, with_prior=True)
-        fac, _ = solver.factorize(nm, cons.arrays())
+    # the Laplace covariance: the Fisher matrix (with the priors) at the MAP
+    nm = solver.normal_at(lay, theta_s, theta_g, data, idx, prior, t_df=t_df, fisher=True, with_prior=True)
+    fac, _ = solver.factorize(nm, ca)
     _check_rank(fac, lay, cons)
     cov_s, cov_g = solver.covariance(fac, lay.n_global)
     return MapResult(lay, data, idx, prior, cons, theta_s, theta_g, cov_s, cov_g, it, converged,

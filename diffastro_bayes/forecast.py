@@ -29,7 +29,6 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
 import pandas as pd
 import xarray as xr
@@ -105,11 +104,7 @@ def full_covariance(fac: solver.Factor, n_global: int):
     the top-left blocks of the inverse KKT matrix, from the same factorisation as
     :func:`solver.covariance` (inverse of ``[[D, U], [U^T, V]]`` by its Schur complement
     ``R``: cross block ``-D^-1 U R^-1``)."""
-    S, ns, GK = fac.U.shape
-    Rinv = jsl.lu_solve(fac.lu, jnp.eye(GK))
-    Dinv = solver._chol_solve(fac.Lc, jnp.broadcast_to(jnp.eye(ns), (S, ns, ns)))
-    V = jnp.einsum("sij,sjk->sik", Dinv, fac.U)
-    VR = jnp.einsum("sik,kl->sil", V, Rinv)
+    Dinv, V, VR, Rinv = solver.covariance_blocks(fac)
     cov_s = (Dinv + jnp.einsum("sil,sjl->sij", VR, V)) * fac.ds[:, :, None] * fac.ds[:, None, :]
     cov_sg = -VR[:, :, :n_global] * fac.ds[:, :, None] * fac.dg[None, None, :]
     cov_g = Rinv[:n_global, :n_global] * fac.dg[:, None] * fac.dg[None, :]

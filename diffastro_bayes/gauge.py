@@ -44,7 +44,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from .plate import Layout, PlateData
-from .solver import Constraints, UnderdeterminedError
+from .solver import Constraints, UnderdeterminedError, reduce_stars
 
 POS_UNIT = np.radians(0.1)  # positions in the pm constraints are in units of 0.1 deg
 
@@ -117,21 +117,17 @@ def null_space(nm, threshold: float = NULL_THRESHOLD):
     (n_null, G), the scalings ds, dg).  Every null direction has a global part (a pure
     star-parameter change always changes that star's predictions), so it is a
     null eigenvector g of the scaled Schur complement with star part s = -D^-1 B g."""
-    D, B, Gg = (np.asarray(a) for a in (nm.D, nm.B, nm.Gg))
-    ds = 1 / np.sqrt(np.einsum("sii->si", D))
-    dg = 1 / np.sqrt(np.maximum(np.diag(Gg), 1e-300))
-    Dt = D * ds[:, :, None] * ds[:, None, :]
-    Bt = B * ds[:, :, None] * dg[None, None, :]
-    W = np.linalg.solve(Dt, Bt)
-    S, ns, G = Bt.shape
-    # sum_s Bt_s^T W_s as one BLAS product (np.einsum would loop in C without BLAS)
-    Sc = Gg * dg[:, None] * dg[None, :] - Bt.reshape(S * ns, G).T @ W.reshape(S * ns, G)
+    red = reduce_stars(nm)  # the Jacobi-scaled Schur complement, as the solver forms it
+    ds, dg, Linv, W = (np.asarray(a) for a in (red.ds, red.dg, red.Linv, red.W))
+    Sc = np.asarray(red.Sc)
     Sc = 0.5 * (Sc + Sc.T)
-    ev = sla.eigvalsh(Sc)  # all eigenvalues (cheap), eigenvectors only of the null ones
+    ev = sla.eigvalsh(Sc, driver="ev")  # all eigenvalues (cheap), eigenvectors only of the null ones
     rel = ev / ev[-1]
     k = int(np.sum(rel < threshold))
+    G = Sc.shape[0]
     Ng = sla.eigh(Sc, subset_by_index=(0, k - 1))[1].T if k else np.zeros((0, G))
-    Ns = -(W.reshape(S * ns, G) @ Ng.T).T.reshape(k, S, ns)
+    # star part s = -Dt^-1 Bt g = -Linv^T (Linv Bt) g
+    Ns = -np.einsum("sji,sjn->nsi", Linv, W @ Ng.T)
     return rel, Ns, Ng, ds, dg
 
 
@@ -143,7 +139,8 @@ def select_constraints(names, Cs, Cg, Ns, Ng, ds, dg, tol: float = 0.05):
     in order while at least a fraction ``tol`` of their null-space part is new (a
     candidate that adds only a sliver would be satisfied by huge null moves and in
     effect constrain what the data see).  Returns the kept indices."""
-    CN = (np.einsum("ksi,nsi->kn", Cs * ds[None], Ns) + (Cg * dg[None]) @ Ng.T)
+    n_star = ds.size
+    CN = (Cs * ds[None]).reshape(Cs.shape[0], n_star) @ Ns.reshape(Ns.shape[0], n_star).T + (Cg * dg[None]) @ Ng.T
     norms = np.sqrt(np.sum((Cs * ds[None]) ** 2, axis=(1, 2)) + np.sum((Cg * dg[None]) ** 2, axis=1))
     CN = CN / np.maximum(norms, 1e-300)[:, None]
     basis: list[np.ndarray] = []

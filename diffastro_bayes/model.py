@@ -34,7 +34,7 @@ import xarray as xr
 from numpyro.distributions import constraints
 
 from . import solver
-from .plate import Layout, PlateData, predict, unpack
+from .plate import Layout, PlateData, join_global, predict, split_global, unpack
 
 LOGLIK_DRAWS = 200
 """At most this many draws (in total over chains: the first ``ceil(200 / chains)`` of each
@@ -108,36 +108,12 @@ def _obs_dist(pred, sigma, t_df):
     return dist.Normal(pred, sigma) if t_df is None else dist.StudentT(t_df, pred, sigma)
 
 
-def _split_global(lay: Layout, g):
-    """Global vector (G,) -> plate part (frame-1, n_plate_coef) and cal_al, cal_ac."""
-    nc = lay.n_plate_coef
-    plates = g[: lay.n_plate].reshape(lay.n_frame - 1, nc)
-    out = {"plate": plates[:, :6]}
-    if lay.quadratic:
-        out["plate_quad"] = plates[:, 6:]
-    if lay.calibration:
-        shape = (2, lay.n_rows, lay.n_cols, 3)
-        out["cal_al"] = g[lay.n_plate : lay.n_plate + lay.n_cal_one].reshape(shape)
-        out["cal_ac"] = g[lay.n_plate + lay.n_cal_one :].reshape(shape)
-    return out
-
-
-def _join_global(lay: Layout, parts: dict):
-    plates = parts["plate"]
-    if lay.quadratic:
-        plates = jnp.concatenate([plates, parts["plate_quad"]], axis=1)
-    g = [plates.reshape(-1)]
-    if lay.calibration:
-        g += [parts["cal_al"].reshape(-1), parts["cal_ac"].reshape(-1)]
-    return jnp.concatenate(g)
-
-
 def _block_priors(lay: Layout, prior: solver.PriorVec) -> dict:
     """ElementPrior of every latent block (plate blocks: frames 1.. only)."""
     out = {}
     for j, name in enumerate(lay.star_names()):
         out[name] = ElementPrior(prior.kind_s[:, j], prior.loc_s[:, j], prior.scale_s[:, j], prior.df_s[:, j])
-    pieces = [_split_global(lay, a) for a in (prior.kind_g, prior.loc_g, prior.scale_g, prior.df_g)]
+    pieces = [split_global(lay, a) for a in (prior.kind_g, prior.loc_g, prior.scale_g, prior.df_g)]
     for name in pieces[0]:
         out[name] = ElementPrior(*(p[name] for p in pieces))
     return out
@@ -151,7 +127,7 @@ def site_name(block: str) -> str:
 def site_values(lay: Layout, theta_s, theta_g) -> dict:
     """Latent site values of :func:`plate_model` from the solver's (theta_s, theta_g)."""
     p = {name: theta_s[..., j] for j, name in enumerate(lay.star_names())}
-    p.update({site_name(k): v for k, v in _split_global(lay, theta_g).items()})
+    p.update({site_name(k): v for k, v in split_global(lay, theta_g).items()})
     return p
 
 
@@ -164,7 +140,7 @@ def _model(data: PlateData, lay: Layout, prior: solver.PriorVec, t_df, obs: bool
         if name in priors:
             d = priors[name]
             parts[name] = numpyro.sample(site_name(name), d.to_event(len(d.batch_shape)))
-    p = unpack(lay, jnp.stack(stars, axis=1), _join_global(lay, parts))
+    p = unpack(lay, jnp.stack(stars, axis=1), join_global(lay, parts))
     numpyro.deterministic("plate", p["plate"])
     if lay.quadratic:
         numpyro.deterministic("plate_quad", p["plate_quad"])

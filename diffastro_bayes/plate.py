@@ -142,8 +142,35 @@ def data_from(tree: xr.DataTree) -> PlateData:
 # --- parameters <-> vectors -----------------------------------------------------------
 
 
+def split_global(lay: Layout, theta_g) -> dict:
+    """Global vector (G,) -> ``plate`` (frame - 1, 6) of the free frames (1..), ``plate_quad``,
+    ``cal_al``, ``cal_ac`` (2, row, col, 3), as the layout has them."""
+    nc = lay.n_plate_coef
+    plates = theta_g[: lay.n_plate].reshape(lay.n_frame - 1, nc)
+    p = {"plate": plates[:, :6]}
+    if lay.quadratic:
+        p["plate_quad"] = plates[:, 6:]
+    if lay.calibration:
+        shape = (2, lay.n_rows, lay.n_cols, 3)
+        p["cal_al"] = theta_g[lay.n_plate : lay.n_plate + lay.n_cal_one].reshape(shape)
+        p["cal_ac"] = theta_g[lay.n_plate + lay.n_cal_one :].reshape(shape)
+    return p
+
+
+def join_global(lay: Layout, parts: dict):
+    """Inverse of :func:`split_global` (plates of the free frames only)."""
+    plates = jnp.asarray(parts["plate"])
+    if lay.quadratic:
+        plates = jnp.concatenate([plates, jnp.asarray(parts["plate_quad"])], axis=1)
+    g = [plates.reshape(-1)]
+    if lay.calibration:
+        g += [jnp.asarray(parts["cal_al"]).reshape(-1), jnp.asarray(parts["cal_ac"]).reshape(-1)]
+    return jnp.concatenate(g)
+
+
 def unpack(lay: Layout, theta_s, theta_g) -> dict:
-    """Star block (src, ns) and global vector (G,) -> named parameter arrays."""
+    """Star block (src, ns) and global vector (G,) -> named parameter arrays (``plate``
+    and ``plate_quad`` over all frames, frame 0 the fixed identity)."""
     p = {"eta0": theta_s[:, 0], "zeta0": theta_s[:, 1]}
     k = 2
     if lay.pm:
@@ -151,17 +178,11 @@ def unpack(lay: Layout, theta_s, theta_g) -> dict:
         k = 4
     if lay.parallax:
         p["parallax"] = theta_s[:, k]
-    nc = lay.n_plate_coef
-    plates = theta_g[: lay.n_plate].reshape(lay.n_frame - 1, nc)
-    ident = jnp.concatenate([jnp.asarray(PLATE_IDENTITY), jnp.zeros(nc - 6)])[None]
-    plates = jnp.concatenate([ident, plates], axis=0)
-    p["plate"] = plates[:, :6]
+    g = split_global(lay, theta_g)
+    p["plate"] = jnp.concatenate([jnp.asarray(PLATE_IDENTITY)[None], g.pop("plate")], axis=0)
     if lay.quadratic:
-        p["plate_quad"] = plates[:, 6:]
-    if lay.calibration:
-        shape = (2, lay.n_rows, lay.n_cols, 3)
-        p["cal_al"] = theta_g[lay.n_plate : lay.n_plate + lay.n_cal_one].reshape(shape)
-        p["cal_ac"] = theta_g[lay.n_plate + lay.n_cal_one :].reshape(shape)
+        p["plate_quad"] = jnp.concatenate([jnp.zeros((1, 6)), g.pop("plate_quad")], axis=0)
+    p.update(g)
     return p
 
 
@@ -173,13 +194,9 @@ def pack(lay: Layout, p: dict):
     if lay.parallax:
         cols += [p["parallax"]]
     theta_s = jnp.stack([jnp.asarray(c) for c in cols], axis=1)
-    plates = jnp.asarray(p["plate"])[1:]
-    if lay.quadratic:
-        plates = jnp.concatenate([plates, jnp.asarray(p["plate_quad"])[1:]], axis=1)
-    g = [plates.reshape(-1)]
-    if lay.calibration:
-        g += [jnp.asarray(p["cal_al"]).reshape(-1), jnp.asarray(p["cal_ac"]).reshape(-1)]
-    return theta_s, jnp.concatenate(g)
+    free = {k: jnp.asarray(v)[1:] if k in ("plate", "plate_quad") else v
+            for k, v in p.items() if k in ("plate", "plate_quad", "cal_al", "cal_ac")}
+    return theta_s, join_global(lay, free)
 
 
 # --- the model ------------------------------------------------------------------------

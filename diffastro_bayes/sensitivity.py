@@ -36,6 +36,7 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
+from . import cards
 from . import constants as C
 
 THRESHOLD = 0.05
@@ -281,31 +282,16 @@ class SweepResult:
 
 
 def _set_key(card: dict, key: str, value):
-    from . import cards
-
-    node = card
-    parts = key.split(".")
-    for p in parts[:-1]:
-        if p not in node or not isinstance(node[p], dict):
-            raise cards.CardError(f"unknown card key '{key}'")
-        node = node[p]
-    if parts[-1] not in node:
-        raise cards.CardError(f"unknown card key '{key}'")
-    out = copy.deepcopy(card)
+    """A validated copy of ``card`` with the existing dotted ``key`` set to ``value``."""
+    try:
+        cards.get_key(card, key)
+    except (KeyError, TypeError):
+        raise cards.CardError(f"unknown card key '{key}'") from None
     nested: dict = {}
-    cur = nested
-    for p in parts[:-1]:
-        cur = cur.setdefault(p, {})
-    cur[parts[-1]] = value
+    cards.set_key(nested, key, value)
+    out = copy.deepcopy(card)
     cards._merge(out, nested)
     return cards.validate(out)
-
-
-def _get_key(card: dict, key: str):
-    node = card
-    for p in key.split("."):
-        node = node[p]
-    return node
 
 
 def _light_tree(tree, res):
@@ -357,7 +343,7 @@ def prior_sweep(tree: xr.DataTree, card: dict | None = None, grid: dict | None =
     shifts, stabs = [], []
     for key, values in grid.items():
         for v in values:
-            ref = _get_key(card, key)
+            ref = cards.get_key(card, key)
             numeric = isinstance(v, (int, float)) and isinstance(ref, (int, float)) and not isinstance(ref, bool)
             value = v * ref if (relative and numeric) else v
             c = _set_key(card, key, value)
@@ -401,8 +387,6 @@ def prior_sweep(tree: xr.DataTree, card: dict | None = None, grid: dict | None =
 
 
 def _parse_sweep(items):
-    from . import cards
-
     grid = {}
     for item in items or []:
         if "=" not in item:

@@ -9,6 +9,12 @@ Lagrange multipliers) and back-substitutes.  Nothing of size (obs x params) or
 (params x params) over the stars is ever formed: memory grows linearly with the
 number of stars.
 
+The plate model is nearly linear: one Gauss-Newton step from the data-only start
+leaves ~1e-6 of the error.  With a Gaussian likelihood and normal / flat priors the
+MAP therefore takes one factorised step and then *chord* steps (:func:`chord_step`:
+exact gradient, the first step's factorisation), refactorising only where a step
+fails to contract by 10; the Laplace covariance is factorised once more at the MAP.
+
 Notation: ``theta_s`` (src, ns) star parameters, ``theta_g`` (G,) global parameters,
 ``C_s theta_s + C_g theta_g = 0`` the gauge constraints (K rows).
 Objective: ``0.5 * sum rho(r_o) + sum prior terms`` with ``r = (pred - obs)/sigma``.
@@ -65,6 +71,8 @@ class Index(NamedTuple):
 
     src: jax.Array  # (obs,)
     gidx: jax.Array  # (obs, n_local_global)
+    frame: jax.Array  # (obs,) frame index (0 = the reference frame)
+    ccd: jax.Array  # (obs,) (fov * n_rows + row) * n_cols + col
 
 
 # --- priors -----------------------------------------------------------------------------
@@ -121,11 +129,12 @@ def build_index(lay: Layout, data: PlateData) -> Index:
     frame = np.asarray(data.frame)
     plate = np.where(frame[:, None] > 0, (frame[:, None] - 1) * nc + np.arange(nc)[None], G)
     parts = [plate]
+    ccd = (np.asarray(data.fov) * lay.n_rows + np.asarray(data.row)) * lay.n_cols + np.asarray(data.col)
     if lay.calibration:
-        base = ((np.asarray(data.fov) * lay.n_rows + np.asarray(data.row)) * lay.n_cols + np.asarray(data.col)) * 3
-        cal = lay.n_plate + base[:, None] + np.arange(3)[None]
+        cal = lay.n_plate + 3 * ccd[:, None] + np.arange(3)[None]
         parts += [cal, cal + lay.n_cal_one]
-    return Index(src=jnp.asarray(data.source), gidx=jnp.asarray(np.concatenate(parts, axis=1), dtype=jnp.int64))
+    return Index(src=jnp.asarray(data.source), gidx=jnp.asarray(np.concatenate(parts, axis=1), dtype=jnp.int64),
+                 frame=jnp.asarray(frame, dtype=jnp.int64), ccd=jnp.asarray(ccd, dtype=jnp.int64))
 
 
 def _local_vectors(lay: Layout, theta_s, theta_g, idx: Index):
@@ -199,20 +208,51 @@ class Normal(NamedTuple):
     gg: jax.Array
 
 
+def _global_vector(lay: Layout, v, idx: Index):
+    """Sum per-observation vectors over the local global parameters (obs, nl, ...) into (G, ...)."""
+    nc, F, M = lay.n_plate_coef, lay.n_frame, 2 * lay.n_rows * lay.n_cols
+    seg = jax.ops.segment_sum
+    tail = v.shape[2:]
+    plate = seg(v[:, :nc], idx.frame, num_segments=F)[1:].reshape(lay.n_plate, *tail)
+    if not lay.calibration:
+        return plate
+    cal = seg(v[:, nc:], idx.ccd, num_segments=M).reshape(M, 2, 3, *tail)
+    return jnp.concatenate([plate, jnp.moveaxis(cal, 1, 0).reshape(lay.n_cal, *tail)])
+
+
 def assemble(lay: Layout, r, Js, Jg, idx: Index, w) -> Normal:
-    """Scatter the local normal-equation blocks (weights w (obs, 2)) into the arrow."""
-    G, S = lay.n_global, lay.n_src
+    """Sum the local normal-equation blocks (weights w (obs, 2)) into the arrow.
+
+    Each observation touches the plate constants of one frame and the calibration of
+    one CCD, so every block is a segment sum over (frame), (CCD), (frame, CCD),
+    (star, frame) or (star, CCD), laid out densely by reshapes; no scatter per matrix
+    element.  Frame 0 (the reference frame, fixed) is summed and dropped."""
+    S, F, nc, ns = lay.n_src, lay.n_frame, lay.n_plate_coef, lay.ns
+    seg = jax.ops.segment_sum
     Jsw = Js * w[..., None]
     Jgw = Jg * w[..., None]
-    D = jax.ops.segment_sum(jnp.einsum("oki,okj->oij", Jsw, Js), idx.src, num_segments=S)
-    gs = jax.ops.segment_sum(jnp.einsum("oki,ok->oi", Jsw, r), idx.src, num_segments=S)
+    D = seg(jnp.einsum("oki,okj->oij", Jsw, Js), idx.src, num_segments=S)
+    gs = seg(jnp.einsum("oki,ok->oi", Jsw, r), idx.src, num_segments=S)
     sg = jnp.einsum("oki,okj->oij", Jsw, Jg)  # (obs, ns, nl)
-    B = jnp.zeros((S, lay.ns, G + 1)).at[idx.src[:, None, None], jnp.arange(lay.ns)[None, :, None],
-                                          idx.gidx[:, None, :]].add(sg)
-    gg_loc = jnp.einsum("oki,okj->oij", Jgw, Jg)
-    Gg = jnp.zeros((G + 1, G + 1)).at[idx.gidx[:, :, None], idx.gidx[:, None, :]].add(gg_loc)
-    gg = jnp.zeros(G + 1).at[idx.gidx].add(jnp.einsum("oki,ok->oi", Jgw, r))
-    return Normal(D, B[:, :, :G], Gg[:G, :G], gs, gg[:G])
+    gl = jnp.einsum("oki,okj->oij", Jgw, Jg)  # (obs, nl, nl)
+    gg = _global_vector(lay, jnp.einsum("oki,ok->oi", Jgw, r), idx)
+    npl = lay.n_plate
+    PP = seg(gl[:, :nc, :nc], idx.frame, num_segments=F)[1:]
+    PP = jnp.einsum("kij,kl->kilj", PP, jnp.eye(F - 1)).reshape(npl, npl)  # block diagonal
+    BP = seg(sg[:, :, :nc], idx.src * F + idx.frame, num_segments=S * F).reshape(S, F, ns, nc)[:, 1:]
+    BP = jnp.transpose(BP, (0, 2, 1, 3)).reshape(S, ns, npl)
+    if not lay.calibration:
+        return Normal(D, BP, PP, gs, gg)
+    M, ncal = 2 * lay.n_rows * lay.n_cols, lay.n_cal
+    # calibration order: direction (AL, AC), CCD, degree
+    CC = seg(gl[:, nc:, nc:], idx.ccd, num_segments=M).reshape(M, 2, 3, 2, 3)
+    CC = jnp.einsum("cakbl,ce->ackbel", CC, jnp.eye(M)).reshape(ncal, ncal)
+    PC = seg(gl[:, :nc, nc:], idx.frame * M + idx.ccd, num_segments=F * M).reshape(F, M, nc, 2, 3)[1:]
+    PC = jnp.transpose(PC, (0, 2, 3, 1, 4)).reshape(npl, ncal)
+    BC = seg(sg[:, :, nc:], idx.src * M + idx.ccd, num_segments=S * M).reshape(S, M, ns, 2, 3)
+    BC = jnp.transpose(BC, (0, 2, 3, 1, 4)).reshape(S, ns, ncal)
+    Gg = jnp.block([[PP, PC], [PC.T, CC]])
+    return Normal(D, jnp.concatenate([BP, BC], axis=2), Gg, gs, gg)
 
 
 def add_prior(nm: Normal, theta_s, theta_g, prior: PriorVec, fisher: bool) -> Normal:
@@ -239,32 +279,55 @@ class Factor(NamedTuple):
     R: jax.Array  # reduced system (for rank checks)
 
 
+class Reduced(NamedTuple):
+    """The star blocks eliminated from the (unconstrained) normal equations, scaled."""
+
+    ds: jax.Array  # (src, ns) Jacobi scaling of star parameters
+    dg: jax.Array  # (G,) of globals
+    Lc: jax.Array  # (src, ns, ns) Cholesky factors of the scaled star blocks
+    Linv: jax.Array  # (src, ns, ns) their inverses
+    Bt: jax.Array  # (src, ns, G) scaled B
+    W: jax.Array  # (src, ns, G) Linv @ Bt
+    Sc: jax.Array  # (G, G) scaled Schur complement of the globals
+
+
 @jax.jit
-def factorize(nm: Normal, cons: Constraints) -> Factor:
+def reduce_stars(nm: Normal) -> Reduced:
+    """Jacobi-scale and eliminate the star blocks: ``Sc = Gt - Bt^T Dt^-1 Bt``."""
     S, ns = nm.D.shape[:2]
     G = nm.Gg.shape[0]
     ds = 1.0 / jnp.sqrt(jnp.maximum(jnp.diagonal(nm.D, axis1=1, axis2=2), 1e-300))
     dg = 1.0 / jnp.sqrt(jnp.maximum(jnp.diagonal(nm.Gg), 1e-300))
     Dt = nm.D * ds[:, :, None] * ds[:, None, :]
     Bt = nm.B * ds[:, :, None] * dg[None, None, :]
-    Gt = nm.Gg * dg[:, None] * dg[None, :]
-    Cs = cons.Cs * ds[None]
-    Cg = cons.Cg * dg[None]
+    Lc = jnp.linalg.cholesky(Dt)
+    # L^{-1} B as a batched product with the explicit (ns x ns) inverse factors: XLA's
+    # batched triangular solve with G right-hand sides is ~10x slower on CPU
+    Linv = jax.scipy.linalg.solve_triangular(Lc, jnp.broadcast_to(jnp.eye(ns), (S, ns, ns)), lower=True)
+    W = jnp.einsum("sij,sjk->sik", Linv, Bt)
+    Wf = W.reshape(S * ns, G)
+    Sc = nm.Gg * dg[:, None] * dg[None, :] - Wf.T @ Wf
+    return Reduced(ds, dg, Lc, Linv, Bt, W, Sc)
+
+
+@jax.jit
+def factorize(nm: Normal, cons: Constraints) -> Factor:
+    """LU factorisation of the constrained system reduced to the globals and multipliers.
+
+    Returns the :class:`Factor` and the constraints' row norms (in scaled coordinates)."""
+    red = reduce_stars(nm)
+    S, ns, G = red.W.shape
+    Cs = cons.Cs * red.ds[None]
+    Cg = cons.Cg * red.dg[None]
     norm = jnp.sqrt(jnp.sum(Cs**2, axis=(1, 2)) + jnp.sum(Cg**2, axis=1))
     Cs, Cg = Cs / norm[:, None, None], Cg / norm[:, None]
-    Lc = jnp.linalg.cholesky(Dt)
-    U = jnp.concatenate([Bt, jnp.transpose(Cs, (1, 2, 0))], axis=2)  # (S, ns, G+K)
-    # L^{-1} U as a batched product with the explicit (ns x ns) inverse factors: XLA's
-    # batched triangular solve with G+K right-hand sides is ~10x slower on CPU
-    Linv = jax.scipy.linalg.solve_triangular(Lc, jnp.broadcast_to(jnp.eye(ns), (S, ns, ns)), lower=True)
-    W = jnp.einsum("sij,sjk->sik", Linv, U)
     K = Cg.shape[0]
-    top = jnp.concatenate([Gt, Cg.T], axis=1)
-    bot = jnp.concatenate([Cg, jnp.zeros((K, K))], axis=1)
-    V = jnp.concatenate([top, bot], axis=0)
-    Wf = W.reshape(S * ns, G + K)
-    R = V - Wf.T @ Wf
-    return Factor(ds, dg, Lc, U, jsl.lu_factor(R), R), norm
+    Wc = jnp.einsum("sij,ksj->sik", red.Linv, Cs)  # (S, ns, K)
+    Wf, Wcf = red.W.reshape(S * ns, G), Wc.reshape(S * ns, K)
+    X = Cg.T - Wf.T @ Wcf
+    R = jnp.block([[red.Sc, X], [X.T, -Wcf.T @ Wcf]])
+    U = jnp.concatenate([red.Bt, jnp.transpose(Cs, (1, 2, 0))], axis=2)
+    return Factor(red.ds, red.dg, red.Lc, U, jsl.lu_factor(R), R), norm
 
 
 def _chol_solve(Lc, b):
@@ -293,11 +356,6 @@ def kkt_solve(fac: Factor, rs, rg, rc):
 # --- Gauss-Newton ------------------------------------------------------------------------
 
 
-class State(NamedTuple):
-    theta_s: jax.Array
-    theta_g: jax.Array
-
-
 @functools.partial(jax.jit, static_argnames=("lay", "t_df"))
 def gn_step(lay: Layout, theta_s, theta_g, data, idx, prior, cons, t_df=None):
     """One (IRLS-)Gauss-Newton step; returns the new state, max |obs change| [rad], objective."""
@@ -313,15 +371,55 @@ def gn_step_factor(lay: Layout, theta_s, theta_g, data, idx, prior, cons, t_df=N
     w, _ = _obs_weights(r, t_df)
     nm = add_prior(assemble(lay, r, Js, Jg, idx, w), theta_s, theta_g, prior, fisher=False)
     fac, norm = factorize(nm, cons)
+    ds, dg = newton_step(fac, norm, cons, theta_s, theta_g, nm.gs, nm.gg)
+    step = _prediction_change(lay, Js, Jg, idx, ds, dg, data)
+    return theta_s + ds, theta_g + dg, step, jnp.max(jnp.abs(ds[:, :2])), fac
+
+
+@jax.jit
+def newton_step(fac: Factor, norm, cons: Constraints, theta_s, theta_g, gs, gg):
+    """The constrained step ``-H^-1 g`` with ``H`` factorised in ``fac``: it also moves
+    the point onto the constraint surface."""
     resid_c = (jnp.einsum("ksi,si->k", cons.Cs, theta_s) + cons.Cg @ theta_g) / norm
     # constraints are scaled by d: C d x~ = C x, so the residual in scaled rows is resid_c
-    xs, xg = kkt_solve(fac, -nm.gs[:, :, None], -nm.gg[:, None], -resid_c[:, None])
-    ds, dg = xs[:, :, 0], xg[:, 0]
-    # change of every prediction (first order), in rad
+    xs, xg = kkt_solve(fac, -gs[:, :, None], -gg[:, None], -resid_c[:, None])
+    return xs[:, :, 0], xg[:, 0]
+
+
+def _prediction_change(lay, Js, Jg, idx, ds, dg, data):
+    """Largest first-order change of any prediction for the step (ds, dg) [rad]."""
     sig = jnp.stack([data.sigma_eta, data.sigma_zeta], -1)
     dz_g = jnp.concatenate([dg, jnp.zeros(1)])[idx.gidx]
     dpred = (jnp.einsum("oki,oi->ok", Js, ds[idx.src]) + jnp.einsum("oki,oi->ok", Jg, dz_g)) * sig
-    return theta_s + ds, theta_g + dg, jnp.max(jnp.abs(dpred)), jnp.max(jnp.abs(ds[:, :2])), fac
+    return jnp.max(jnp.abs(dpred))
+
+
+@functools.partial(jax.jit, static_argnames=("lay",))
+def step_with(lay: Layout, theta_s, theta_g, data, idx, cons, fac: Factor, norm, Js, Jg, gs, gg):
+    """The step ``-H^-1 g`` (``H`` in ``fac``, gradient ``gs, gg`` with the priors) from a
+    point linearised as ``Js, Jg``; returns the new state and the largest prediction change [rad]."""
+    ds, dg = newton_step(fac, norm, cons, theta_s, theta_g, gs, gg)
+    return theta_s + ds, theta_g + dg, _prediction_change(lay, Js, Jg, idx, ds, dg, data)
+
+
+@functools.partial(jax.jit, static_argnames=("lay",))
+def chord_step(lay: Layout, theta_s, theta_g, data, idx, prior, cons, fac: Factor, norm):
+    """A Gauss-Newton step with a given factorisation of the normal equations (the
+    chord / simplified Newton method): the gradient is exact (Gaussian likelihood,
+    normal or flat priors), the matrix is from an earlier point.  The plate model is
+    nearly linear (the Jacobian changes by ~1e-6 relative over the first step), so each
+    step contracts the error by ~1e-6 at the cost of one linearisation.
+    Returns the new state and the largest prediction change [rad]."""
+    r, Js, Jg = linearize(lay, theta_s, theta_g, data, idx)
+    gs = jax.ops.segment_sum(jnp.einsum("oki,ok->oi", Js, r), idx.src, num_segments=lay.n_src)
+    gg = _global_vector(lay, jnp.einsum("oki,ok->oi", Jg, r), idx)
+    gs = gs + _prior_terms(theta_s, prior.kind_s, prior.loc_s, prior.scale_s, prior.df_s)[0]
+    gg = gg + _prior_terms(theta_g, prior.kind_g, prior.loc_g, prior.scale_g, prior.df_g)[0]
+    return step_with(lay, theta_s, theta_g, data, idx, cons, fac, norm, Js, Jg, gs, gg)
+
+
+assemble_jit = jax.jit(assemble, static_argnums=0)
+"""The (unweighted: pass ``w = 1``) likelihood normal equations from a linearisation."""
 
 
 @functools.partial(jax.jit, static_argnames=("lay", "t_df", "fisher"))
@@ -333,17 +431,24 @@ def normal_at(lay: Layout, theta_s, theta_g, data, idx, prior, t_df=None, fisher
     return jax.lax.cond(with_prior, lambda: add_prior(nm, theta_s, theta_g, prior, fisher), lambda: nm)
 
 
+def covariance_blocks(fac: Factor):
+    """``Dinv`` (src, ns, ns), ``V R^-1`` (src, ns, G+K) and ``R^-1`` in scaled units,
+    where ``V = D^-1 U``: the pieces of the inverse KKT matrix's star and cross blocks."""
+    S, ns, GK = fac.U.shape
+    Rinv = jsl.lu_solve(fac.lu, jnp.eye(GK))
+    Dinv = _chol_solve(fac.Lc, jnp.broadcast_to(jnp.eye(ns), (S, ns, ns)))
+    V = jnp.einsum("sij,sjk->sik", Dinv, fac.U)
+    VR = (V.reshape(S * ns, GK) @ Rinv).reshape(S, ns, GK)  # one BLAS product
+    return Dinv, V, VR, Rinv
+
+
 @functools.partial(jax.jit, static_argnames=("n_global",))
 def covariance(fac: Factor, n_global: int):
     """Laplace covariance: star blocks (src, ns, ns) and the global block (G, G).
 
     Constrained inverse: the top-left block of the inverse KKT matrix."""
-    S, ns, GK = fac.U.shape
-    Rinv = jsl.lu_solve(fac.lu, jnp.eye(GK))
-    Dinv = _chol_solve(fac.Lc, jnp.broadcast_to(jnp.eye(ns), (S, ns, ns)))
-    V = jnp.einsum("sij,sjk->sik", Dinv, fac.U)
-    cov_s = Dinv + jnp.einsum("sik,kl,sjl->sij", V, Rinv, V)
-    cov_s = cov_s * fac.ds[:, :, None] * fac.ds[:, None, :]
+    Dinv, V, VR, Rinv = covariance_blocks(fac)
+    cov_s = (Dinv + jnp.einsum("sil,sjl->sij", VR, V)) * fac.ds[:, :, None] * fac.ds[:, None, :]
     cov_g = Rinv[:n_global, :n_global] * fac.dg[:, None] * fac.dg[None, :]
     return cov_s, cov_g
 
@@ -358,7 +463,7 @@ def perturbation_draws(key, lay, Js, Jg, idx, wf, prior_curv_s, prior_curv_g, fa
     O = Js.shape[0]
     xi = jax.random.normal(k1, (O, 2, n_draws)) * jnp.sqrt(wf)[..., None]
     es = jax.ops.segment_sum(jnp.einsum("oki,okm->oim", Js, xi), idx.src, num_segments=lay.n_src)
-    eg = jnp.zeros((lay.n_global + 1, n_draws)).at[idx.gidx].add(jnp.einsum("oki,okm->oim", Jg, xi))[:-1]
+    eg = _global_vector(lay, jnp.einsum("oki,okm->oim", Jg, xi), idx)
     es = es + jnp.sqrt(prior_curv_s)[..., None] * jax.random.normal(k2, es.shape)
     eg = eg + jnp.sqrt(prior_curv_g)[..., None] * jax.random.normal(k3, eg.shape)
     K = fac.lu[0].shape[0] - lay.n_global

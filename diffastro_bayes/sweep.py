@@ -129,12 +129,8 @@ def _nested(setting: dict) -> dict:
         parts = key.split(".")
         if parts[0] != "priors" or len(parts) < 2:
             raise SweepError(f"a sweep may only vary [priors] entries (priors.BLOCK.FIELD), not {key!r}")
-        node = out
-        for p in parts[:-1]:
-            node = node.setdefault(p, {})
-            if not isinstance(node, dict):
-                raise SweepError(f"prior setting {key!r} conflicts with another entry")
-        node[parts[-1]] = value
+        if not cards.set_key(out, key, value):
+            raise SweepError(f"prior setting {key!r} conflicts with another entry")
     return out
 
 
@@ -399,7 +395,7 @@ def _sweep_tree(sim, card, lay, cons, members, seed_list, settings, out, base_se
         "resid_std_zeta": xr.Variable("sweep", out["resid_std"][:, 1], {"units": "1", "long_name": "std of AC residual / sigma"}),
     }
     for key in dict.fromkeys(k for s in settings for k in s):
-        vals = [settings[k].get(key, _lookup(card, key)) for _, k in members]
+        vals = [settings[k].get(key, cards.get_key(card, key)) for _, k in members]
         member_vars[key] = xr.Variable("sweep", np.asarray(vals), {"long_name": f"card entry {key}"})
     sweep_coord = {"sweep": np.arange(n), "seed": ("sweep", seed_coord, {"units": "1", "long_name": "noise seed"})}
     point = fit.params_dataset({k: np.asarray(v) for k, v in params.items()}, lay, coords, ("sweep",))
@@ -427,13 +423,6 @@ def _sweep_tree(sim, card, lay, cons, members, seed_list, settings, out, base_se
 
 def seeds_given(seed_list) -> bool:
     return seed_list != [None]
-
-
-def _lookup(card, key):
-    node = card
-    for p in key.split("."):
-        node = node[p]
-    return node
 
 
 class _GaugeView:

@@ -72,3 +72,61 @@ def test_laplace_draws_reproduce_the_covariance(small_map):
     ts, tg = pack(lay, {k: v[0] for k, v in draws.items()})
     viol = np.einsum("ksi,si->k", np.asarray(small_map.constraints.Cs), np.asarray(ts)) + np.asarray(small_map.constraints.Cg) @ np.asarray(tg)
     assert np.max(np.abs(viol)) < 1e-6 * C.UAS2RAD
+
+
+@pytest.mark.parametrize("model", [{}, {"quadratic": True, "parallax": True}, {"calibration": False, "proper_motion": False}])
+def test_structured_assembly_equals_sparse_normal_matrix(tiny_sim, model):
+    """The segment-sum assembly of the block-arrow normal equations equals J^T W J and
+    J^T W r of the scipy sparse Jacobian (reference.py), for several layouts."""
+    from diffastro_bayes.plate import data_from, layout_from
+
+    card = cards.card_from_dict({**__import__("conftest").TINY, "model": model})
+    lay, data = layout_from(tiny_sim, card), data_from(tiny_sim)
+    idx = solver.build_index(lay, data)
+    ts, tg = fit.initial_guess(lay, data)
+    r, Js, Jg = solver.linearize(lay, ts, tg, data, idx)
+    w = np.random.default_rng(0).uniform(0.5, 2.0, size=np.shape(r))
+    nm = solver.assemble(lay, r, Js, Jg, idx, w)
+    rv, J = reference.sparse_jacobian(lay, ts, tg, data, idx)
+    H = (J.T @ (J.multiply(w.reshape(-1)[:, None]))).toarray()
+    g = J.T @ (w.reshape(-1) * rv)
+    n_s = lay.n_src * lay.ns
+    D_ref = np.stack([H[i * lay.ns:(i + 1) * lay.ns, i * lay.ns:(i + 1) * lay.ns] for i in range(lay.n_src)])
+    for ours, ref in ((nm.D, D_ref), (nm.B, H[:n_s, n_s:].reshape(lay.n_src, lay.ns, -1)), (nm.Gg, H[n_s:, n_s:]),
+                      (nm.gs, g[:n_s].reshape(lay.n_src, lay.ns)), (nm.gg, g[n_s:])):
+        # summation order differs: agreement to rounding of the largest element
+        np.testing.assert_allclose(np.asarray(ours), ref, rtol=0, atol=1e-13 * np.max(np.abs(ref)))
+
+
+def test_chord_steps_reach_the_gauss_newton_map(tiny_sim, monkeypatch):
+    """solve_map's chord steps (one factorisation, then exact-gradient steps) end at the
+    point full Gauss-Newton steps reach, with informative priors too; a stalling chord
+    step triggers a refactorisation."""
+    card = cards.card_from_dict({**__import__("conftest").TINY, "priors": {"pm": {"scale": 5.0}, "cal": {"scale": 0.5}}})
+    n_fact = []
+    factorize = solver.factorize
+    monkeypatch.setattr(solver, "factorize", lambda *a: n_fact.append(1) or factorize(*a))
+    res = fit.solve_map(tiny_sim, card)
+    assert res.converged and len(n_fact) == 2  # the first step's and the covariance's
+    ts, tg = fit.initial_guess(res.layout, res.data)
+    for _ in range(6):
+        ts, tg, step, _ = solver.gn_step(res.layout, ts, tg, res.data, res.index, res.prior, res.constraints.arrays())
+    assert float(step) < 1e-4 * C.UAS2RAD
+    tol = 0.01 * C.UAS2RAD
+    np.testing.assert_allclose(np.asarray(res.theta_s[:, :2]), np.asarray(ts[:, :2]), rtol=0, atol=tol)
+    np.testing.assert_allclose(np.asarray(res.theta_g[res.layout.n_plate:]), np.asarray(tg[res.layout.n_plate:]),
+                               rtol=0, atol=tol)
+    # a chord step that reports no contraction: the next step refactorises
+    chord = solver.chord_step
+    calls = []
+
+    def stalling(*a):
+        out = chord(*a)
+        calls.append(1)
+        return (*out[:2], out[2] * 1e6) if len(calls) == 1 else out
+
+    monkeypatch.setattr(solver, "chord_step", stalling)
+    n_fact.clear()
+    res2 = fit.solve_map(tiny_sim, card)
+    assert res2.converged and len(n_fact) == 3
+    np.testing.assert_allclose(np.asarray(res2.theta_s[:, :2]), np.asarray(res.theta_s[:, :2]), rtol=0, atol=tol)

@@ -1,11 +1,13 @@
 """MAP solve time: structured Gauss-Newton vs scipy sparse vs NumPyro AutoDelta + Adam.
 
-On the default card and at N ~ 1000 stars, in one run: the MAP wall time after JIT,
+On the default card and at N ~ 1000 stars, in one run: the MAP wall time after JIT
+(min and median of ``--repeat`` warm calls), the share of CPU time the hypervisor took
+meanwhile (steal, from /proc/stat: on a shared VM it slows everything by that much),
 the JIT time, the scipy sparse (SuperLU KKT) Gauss-Newton from the same start, and
 NumPyro AutoDelta + Adam until every prediction is within 0.1 uas of the MAP (capped),
-with the ratios.  Run by hand:
+with the ratios (against the minimum).  Run by hand:
 
-    python benchmarks/bench_map.py [--adam-cap 120] [--skip-1000]
+    python benchmarks/bench_map.py [--adam-cap 120] [--skip-1000] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -22,13 +24,35 @@ from diffastro_bayes import constants as C
 from diffastro_bayes.plate import join_global, predict, unpack
 
 
-def time_map(sim, card):
+def cpu_times():
+    """(steal, total) jiffies of all CPUs from /proc/stat (Linux; None elsewhere)."""
+    try:
+        with open("/proc/stat") as f:
+            v = [int(x) for x in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    return v[7], sum(v[:8])
+
+
+def steal_since(t0):
+    """Fraction of CPU time the hypervisor took (steal) since ``cpu_times()`` gave t0."""
+    t1 = cpu_times()
+    if t0 is None or t1 is None or t1[1] == t0[1]:
+        return float("nan")
+    return (t1[0] - t0[0]) / (t1[1] - t0[1])
+
+
+def time_map(sim, card, repeat):
+    """JIT time (first call minus a warm call) and the warm wall times of ``repeat`` calls."""
     t0 = time.perf_counter()
     fit.solve_map(sim, card)
     first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    res = fit.solve_map(sim, card)
-    return res, first - (time.perf_counter() - t0), time.perf_counter() - t0
+    warm = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        res = fit.solve_map(sim, card)
+        warm.append(time.perf_counter() - t0)
+    return res, first - min(warm), warm
 
 
 def time_scipy(res):
@@ -76,22 +100,27 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--adam-cap", type=float, default=120.0, help="time cap for AutoDelta+Adam [s]")
     ap.add_argument("--skip-1000", action="store_true", help="only the default card")
+    ap.add_argument("--repeat", type=int, default=3, help="warm MAP calls per case (min and median reported)")
     args = ap.parse_args()
     cases = [("default (N~320)", {})] + ([] if args.skip_1000 else [("N~1000", {"scenario": {"n_g13": 115.0}})])
-    print("| case | stars | MAP after JIT [s] | JIT [s] | scipy sparse GN [s] | ratio MAP/scipy | "
-          "AutoDelta+Adam [s] (steps, final err uas) | ratio Adam/MAP |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| case | stars | MAP after JIT [s] min (median) | CPU steal | JIT [s] | scipy sparse GN [s] | "
+          "ratio MAP/scipy | AutoDelta+Adam [s] (steps, final err uas) | ratio Adam/MAP |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for label, over in cases:
         card = cards.card_from_dict(over)
         sim = simulate.simulate(card, seed=1)
-        res, jit, t_map = time_map(sim, card)
+        c0 = cpu_times()
+        res, jit, warm = time_map(sim, card, args.repeat)
+        steal = steal_since(c0)
+        t_map = min(warm)
         t_sp, _ = time_scipy(res)
         pcard = cards.card_from_dict({**over, "gauge": {"mode": "prior"}})
         res_p = fit.solve_map(sim, pcard)
         t_ad, n_ad, err = time_adam(sim, pcard, res_p, args.adam_cap)
         capped = " capped" if err >= 0.1 else ""
-        print(f"| {label} | {sim['constant_data'].sizes['source']} | {t_map:.2f} | {jit:.1f} | {t_sp:.2f} | "
-              f"{t_map / t_sp:.2f} | {t_ad:.1f}{capped} ({n_ad}, {err:.2g}) | {t_ad / t_map:.0f}{'+' if capped else ''} |")
+        print(f"| {label} | {sim['constant_data'].sizes['source']} | {t_map:.2f} ({np.median(warm):.2f}) | "
+              f"{steal:.0%} | {jit:.1f} | {t_sp:.2f} | {t_map / t_sp:.2f} | "
+              f"{t_ad:.1f}{capped} ({n_ad}, {err:.2g}) | {t_ad / t_map:.0f}{'+' if capped else ''} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -138,6 +138,14 @@ def initial_guess(lay: Layout, data: PlateData):
 NON_GAUSSIAN_PRIORS = (solver.FAMILY_CODE["student_t"], solver.FAMILY_CODE["laplace"])
 """Prior families whose IRLS curvature differs from their Fisher curvature."""
 
+REFACTOR_UAS = 0.1
+"""A factorisation of the normal equations serves chord steps and the Laplace covariance
+while no prediction has moved by more than this [uas] since it was formed: the Jacobian
+(partial derivatives of field angles of ~1000 arcsec) then changes by < 1e-10 relative.
+The solve is: one Gauss-Newton step from the data-only start, Gauss-Newton steps until
+the steps are this small (typically one more: the second step moves ~0.01 uas), then
+chord steps, refactorising wherever a chord step fails to contract by 10."""
+
 
 def solve_map(tree: xr.DataTree, card: dict | None = None, *, progress: bool = False) -> MapResult:
     """MAP of the plate model and its Laplace covariance, for an observation DataTree."""
@@ -162,28 +170,33 @@ def solve_map(tree: xr.DataTree, card: dict | None = None, *, progress: bool = F
         _, _, curv, _ = solver._prior_terms(theta_s, prior.kind_s, prior.loc_s, prior.scale_s, prior.df_s)
         curv = curv.at[:, : lay.ns - 1].set(0.0)
         nm0 = nm0._replace(D=nm0.D + curv[:, :, None] * jnp.eye(lay.ns)[None])
-    cons, analysis = gauge.analyse(lay, card, nm0, np.asarray(theta_s[:, 0]), np.asarray(theta_s[:, 1]))
+    red0 = solver.reduce_stars(nm0)
+    if gaussian:  # the first step's reduction, dispatched now: XLA computes it while the gauge analysis runs
+        nm = solver.add_prior(nm_lik, theta_s, theta_g, prior, fisher=False)
+        red_post = solver.reduce_stars(nm)
+    cons, analysis = gauge.analyse(lay, card, red0, np.asarray(theta_s[:, 0]), np.asarray(theta_s[:, 1]))
     ca = cons.arrays()
     tol = card["solver"]["tol_uas"] * C.UAS2RAD
     converged, step, before = False, np.inf, np.inf
+    moved = np.inf  # largest prediction change since the last factorisation (sum of steps) [rad]
     it = 0
     bar = _progress(progress, card["solver"]["max_iter"], "Gauss-Newton")
     for it in range(1, card["solver"]["max_iter"] + 1):
         if gaussian and it == 1:
-            # a Gauss-Newton step from the gauge analysis' linearisation; then chord steps
-            # with its factorisation, refactorising only where a step fails to contract by 10
-            nm = solver.add_prior(nm_lik, theta_s, theta_g, prior, fisher=False)
-            fac, norm = solver.factorize(nm, ca)
+            # a Gauss-Newton step from the gauge analysis' linearisation
+            fac, norm = solver.factorize_reduced(red_post, ca)
             theta_s, theta_g, new = solver.step_with(lay, theta_s, theta_g, data, idx, ca, fac, norm, Js, Jg,
                                                      nm.gs, nm.gg)
-        elif gaussian:
-            if step > 0.1 * before:
-                nm = solver.normal_at(lay, theta_s, theta_g, data, idx, prior, fisher=True, with_prior=True)
-                fac, norm = solver.factorize(nm, ca)
+            moved = 0.0
+        elif gaussian and moved <= REFACTOR_UAS * C.UAS2RAD and step <= 0.1 * before:
+            # chord step: exact gradient, the last factorisation (still valid: see REFACTOR_UAS)
             theta_s, theta_g, new = solver.chord_step(lay, theta_s, theta_g, data, idx, prior, ca, fac, norm)
-        else:
-            theta_s, theta_g, new, _, _ = solver.gn_step_factor(lay, theta_s, theta_g, data, idx, prior, ca, t_df=t_df)
+        else:  # Gauss-Newton (IRLS for Student-t / Laplace terms) step, refactorising here
+            theta_s, theta_g, new, _, fac, norm = solver.gn_step_factor(lay, theta_s, theta_g, data, idx, prior, ca,
+                                                                        t_df=t_df)
+            moved = 0.0
         before, step = step, float(new)
+        moved += step
         if bar is not None:
             bar.update(1)
             bar.set_postfix(step_uas=f"{step / C.UAS2RAD:.2e}")
@@ -199,9 +212,12 @@ def solve_map(tree: xr.DataTree, card: dict | None = None, *, progress: bool = F
     if not converged:
         warnings.warn(f"Gauss-Newton did not reach {card['solver']['tol_uas']} uas in {it} iterations "
                       f"(last step {step / C.UAS2RAD:.3g} uas)", RuntimeWarning, stacklevel=2)
-    # the Laplace covariance: the Fisher matrix (with the priors) at the MAP
-    nm = solver.normal_at(lay, theta_s, theta_g, data, idx, prior, t_df=t_df, fisher=True, with_prior=True)
-    fac, _ = solver.factorize(nm, ca)
+    # the Laplace covariance needs the Fisher matrix (with the priors) at the MAP: for a
+    # Gaussian fit the last factorisation is that matrix if no prediction has moved by
+    # more than REFACTOR_UAS since; else (and for IRLS weights) it is formed at the MAP
+    if not (gaussian and converged and moved <= REFACTOR_UAS * C.UAS2RAD):
+        nm = solver.normal_at(lay, theta_s, theta_g, data, idx, prior, t_df=t_df, fisher=True, with_prior=True)
+        fac, _ = solver.factorize(nm, ca)
     _check_rank(fac, lay, cons)
     cov_s, cov_g = solver.covariance(fac, lay.n_global)
     return MapResult(lay, data, idx, prior, cons, theta_s, theta_g, cov_s, cov_g, it, converged,

@@ -44,7 +44,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from .plate import Layout, PlateData
-from .solver import Constraints, UnderdeterminedError, reduce_stars
+from .solver import Constraints, Reduced, UnderdeterminedError, reduce_stars
 
 POS_UNIT = np.radians(0.1)  # positions in the pm constraints are in units of 0.1 deg
 
@@ -116,8 +116,9 @@ def null_space(nm, threshold: float = NULL_THRESHOLD):
     Returns (relative eigenvalues of all global directions, null vectors (n_null, src, ns),
     (n_null, G), the scalings ds, dg).  Every null direction has a global part (a pure
     star-parameter change always changes that star's predictions), so it is a
-    null eigenvector g of the scaled Schur complement with star part s = -D^-1 B g."""
-    red = reduce_stars(nm)  # the Jacobi-scaled Schur complement, as the solver forms it
+    null eigenvector g of the scaled Schur complement with star part s = -D^-1 B g.
+    ``nm``: the normal equations or their :func:`solver.reduce_stars` reduction."""
+    red = nm if isinstance(nm, Reduced) else reduce_stars(nm)  # the solver's Schur complement
     ds, dg, Linv, W = (np.asarray(a) for a in (red.ds, red.dg, red.Linv, red.W))
     Sc = np.asarray(red.Sc)
     Sc = 0.5 * (Sc + Sc.T)
@@ -171,7 +172,9 @@ class GaugeAnalysis:
 
 
 def analyse(lay: Layout, card: dict, nm, pos_eta, pos_zeta):
-    """Find the null directions at a data-only linearisation and choose named constraints."""
+    """Find the null directions at a data-only linearisation and choose named constraints.
+
+    ``nm``: the likelihood's normal equations or their :func:`solver.reduce_stars` reduction."""
     if card["gauge"]["mode"] != "constraints":
         G = lay.n_global
         return Constraints((), jnp.zeros((0, lay.n_src, lay.ns)), jnp.zeros((0, G))), None

@@ -11,9 +11,9 @@ number of stars.
 
 The plate model is nearly linear: one Gauss-Newton step from the data-only start
 leaves ~1e-6 of the error.  With a Gaussian likelihood and normal / flat priors the
-MAP therefore takes one factorised step and then *chord* steps (:func:`chord_step`:
-exact gradient, the first step's factorisation), refactorising only where a step
-fails to contract by 10; the Laplace covariance is factorised once more at the MAP.
+MAP (``fit.solve_map``) takes Gauss-Newton steps until they are tiny and then *chord*
+steps (:func:`chord_step`: exact gradient, the last factorisation), and the Laplace
+covariance reuses that factorisation (see ``fit.REFACTOR_UAS``).
 
 Notation: ``theta_s`` (src, ns) star parameters, ``theta_g`` (G,) global parameters,
 ``C_s theta_s + C_g theta_g = 0`` the gauge constraints (K rows).
@@ -315,7 +315,12 @@ def factorize(nm: Normal, cons: Constraints) -> Factor:
     """LU factorisation of the constrained system reduced to the globals and multipliers.
 
     Returns the :class:`Factor` and the constraints' row norms (in scaled coordinates)."""
-    red = reduce_stars(nm)
+    return factorize_reduced(reduce_stars(nm), cons)
+
+
+@jax.jit
+def factorize_reduced(red: Reduced, cons: Constraints) -> Factor:
+    """:func:`factorize` from the eliminated star blocks (:func:`reduce_stars`)."""
     S, ns, G = red.W.shape
     Cs = cons.Cs * red.ds[None]
     Cg = cons.Cg * red.dg[None]
@@ -365,15 +370,16 @@ def gn_step(lay: Layout, theta_s, theta_g, data, idx, prior, cons, t_df=None):
 @functools.partial(jax.jit, static_argnames=("lay", "t_df"))
 def gn_step_factor(lay: Layout, theta_s, theta_g, data, idx, prior, cons, t_df=None):
     """:func:`gn_step`, also returning the factorisation of the step's normal equations
-    (at the step's starting point): for a Gaussian likelihood with normal or flat priors
-    it is the Fisher matrix the Laplace covariance needs."""
+    (at the step's starting point) and the constraints' row norms: for a Gaussian
+    likelihood with normal or flat priors it is the Fisher matrix the Laplace covariance
+    needs, and it serves :func:`chord_step`."""
     r, Js, Jg = linearize(lay, theta_s, theta_g, data, idx)
     w, _ = _obs_weights(r, t_df)
     nm = add_prior(assemble(lay, r, Js, Jg, idx, w), theta_s, theta_g, prior, fisher=False)
     fac, norm = factorize(nm, cons)
     ds, dg = newton_step(fac, norm, cons, theta_s, theta_g, nm.gs, nm.gg)
     step = _prediction_change(lay, Js, Jg, idx, ds, dg, data)
-    return theta_s + ds, theta_g + dg, step, jnp.max(jnp.abs(ds[:, :2])), fac
+    return theta_s + ds, theta_g + dg, step, jnp.max(jnp.abs(ds[:, :2])), fac, norm
 
 
 @jax.jit

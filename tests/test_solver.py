@@ -99,15 +99,30 @@ def test_structured_assembly_equals_sparse_normal_matrix(tiny_sim, model):
 
 
 def test_chord_steps_reach_the_gauss_newton_map(tiny_sim, monkeypatch):
-    """solve_map's chord steps (one factorisation, then exact-gradient steps) end at the
-    point full Gauss-Newton steps reach, with informative priors too; a stalling chord
-    step triggers a refactorisation."""
+    """solve_map (Gauss-Newton steps until they are tiny, then chord steps with the last
+    factorisation, which also serves the covariance) ends at the point that full
+    Gauss-Newton steps reach, with informative priors too; a stalling chord step
+    triggers a refactorisation."""
     card = cards.card_from_dict({**__import__("conftest").TINY, "priors": {"pm": {"scale": 5.0}, "cal": {"scale": 0.5}}})
-    n_fact = []
-    factorize = solver.factorize
-    monkeypatch.setattr(solver, "factorize", lambda *a: n_fact.append(1) or factorize(*a))
+    import jax
+
+    n_fact = []  # factorisations solve_map asks for: direct, or inside a Gauss-Newton step
+
+    def counting(f):
+        def wrapper(*a, **k):
+            if not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(a)):
+                n_fact.append(1)  # a call, not the tracing of an enclosing jitted function
+            return f(*a, **k)
+        return wrapper
+
+    for name in ("factorize", "factorize_reduced", "gn_step_factor"):
+        monkeypatch.setattr(solver, name, counting(getattr(solver, name)))
+    chord = solver.chord_step
+    n_chord = []
+    monkeypatch.setattr(solver, "chord_step", lambda *a: n_chord.append(1) or chord(*a))
     res = fit.solve_map(tiny_sim, card)
-    assert res.converged and len(n_fact) == 2  # the first step's and the covariance's
+    # the first step's, the second (Gauss-Newton) step's; the covariance reuses the latter
+    assert res.converged and len(n_fact) == 2 and len(n_chord) >= 1
     ts, tg = fit.initial_guess(res.layout, res.data)
     for _ in range(6):
         ts, tg, step, _ = solver.gn_step(res.layout, ts, tg, res.data, res.index, res.prior, res.constraints.arrays())
@@ -116,17 +131,21 @@ def test_chord_steps_reach_the_gauss_newton_map(tiny_sim, monkeypatch):
     np.testing.assert_allclose(np.asarray(res.theta_s[:, :2]), np.asarray(ts[:, :2]), rtol=0, atol=tol)
     np.testing.assert_allclose(np.asarray(res.theta_g[res.layout.n_plate:]), np.asarray(tg[res.layout.n_plate:]),
                                rtol=0, atol=tol)
-    # a chord step that reports no contraction: the next step refactorises
-    chord = solver.chord_step
-    calls = []
+    # the reused factorisation gives the covariance of the Fisher matrix at the MAP
+    nm = solver.normal_at(res.layout, res.theta_s, res.theta_g, res.data, res.index, res.prior)
+    cov_s, cov_g = solver.covariance(solver.factorize(nm, res.constraints.arrays())[0], res.layout.n_global)
+    np.testing.assert_allclose(np.asarray(res.cov_s), np.asarray(cov_s), rtol=1e-8, atol=0)
+    np.testing.assert_allclose(np.diag(np.asarray(res.cov_g)), np.diag(np.asarray(cov_g)), rtol=1e-8)
 
+    # a chord step that reports no contraction: the next step refactorises
     def stalling(*a):
         out = chord(*a)
-        calls.append(1)
-        return (*out[:2], out[2] * 1e6) if len(calls) == 1 else out
+        n_chord.append(1)
+        return (*out[:2], out[2] * 1e6) if len(n_chord) == 1 else out
 
     monkeypatch.setattr(solver, "chord_step", stalling)
     n_fact.clear()
+    n_chord.clear()
     res2 = fit.solve_map(tiny_sim, card)
     assert res2.converged and len(n_fact) == 3
     np.testing.assert_allclose(np.asarray(res2.theta_s[:, :2]), np.asarray(res.theta_s[:, :2]), rtol=0, atol=tol)

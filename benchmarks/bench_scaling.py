@@ -13,8 +13,8 @@ revolution pair).  Stars are varied at 1 day, days at N = 300.
 Columns: simulate and MAP wall time of the first call (JIT compilation included),
 ``MAP warm`` the same MAP again in the same process (no compilation), its breakdown
 (gauge analysis, Gauss-Newton / chord steps, normal matrices built outside a step
-(the covariance's at the MAP, chord refactorisations), factorisations outside a step
-(the first step's, the covariance's), rank check, Laplace covariance; the rest is the
+(the covariance's at the MAP where needed), star eliminations and factorisations outside
+a step (the gauge analysis' and the first step's), rank check, Laplace covariance; the rest is the
 initial linearisation and set-up) and the peak resident memory of the process
 (``resource.getrusage(RUSAGE_SELF).ru_maxrss``; tracemalloc does not see XLA's
 buffers).  ``MAP`` here is ``fit.solve_map`` (MAP + Laplace covariance), not the fit
@@ -61,6 +61,7 @@ t2 = time.perf_counter()
 rss_first = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 for mod, name, key in ((gauge, "analyse", "gauge"), (solver, "gn_step_factor", "gn"), (solver, "step_with", "gn"),
                        (solver, "chord_step", "gn"), (solver, "normal_at", "normal"), (solver, "factorize", "factorize"),
+                       (solver, "factorize_reduced", "factorize"), (solver, "reduce_stars", "factorize"),
                        (fit, "_check_rank", "rank"), (solver, "covariance", "covariance")):
     timed(mod, name, key)
 t3 = time.perf_counter()

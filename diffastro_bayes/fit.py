@@ -192,7 +192,7 @@ def solve_map(tree: xr.DataTree, card: dict | None = None, *, progress: bool = F
             # chord step: exact gradient, the last factorisation (still valid: see REFACTOR_UAS)
             theta_s, theta_g, new = solver.chord_step(lay, theta_s, theta_g, data, idx, prior, ca, fac, norm)
         else:  # Gauss-Newton (IRLS for Student-t / Laplace terms) step, refactorising here
-            theta_s, theta_g, new, _, fac, norm = solver.gn_step_factor(lay, theta_s, theta_g, data, idx, prior, ca,
+            theta_s, theta_g, new, fac, norm = solver.gn_step_factor(lay, theta_s, theta_g, data, idx, prior, ca,
                                                                         t_df=t_df)
             moved = 0.0
         before, step = step, float(new)
@@ -320,7 +320,7 @@ def truth_in_gauge(res: MapResult, truth: xr.Dataset, n_iter: int = 6) -> dict:
     flat = res.prior._replace(kind_s=jnp.where(keep[None], res.prior.kind_s, 0),
                               kind_g=jnp.zeros_like(res.prior.kind_g))
     for _ in range(n_iter):
-        ts, tg, step, _ = solver.gn_step(lay, ts, tg, data_t, res.index, flat, res.constraints.arrays())
+        ts, tg, step = solver.gn_step(lay, ts, tg, data_t, res.index, flat, res.constraints.arrays())
         if float(step) < 1e-4 * C.UAS2RAD:
             break
     return unpack(lay, ts, tg)

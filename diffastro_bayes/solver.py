@@ -220,6 +220,13 @@ def _global_vector(lay: Layout, v, idx: Index):
     return jnp.concatenate([plate, jnp.moveaxis(cal, 1, 0).reshape(lay.n_cal, *tail)])
 
 
+def _gradient(lay: Layout, Js, Jg, v, idx: Index):
+    """``J^T v`` for per-observation vectors ``v`` (obs, 2, ...): star part (src, ns, ...)
+    and global part (G, ...)."""
+    gs = jax.ops.segment_sum(jnp.einsum("oki,ok...->oi...", Js, v), idx.src, num_segments=lay.n_src)
+    return gs, _global_vector(lay, jnp.einsum("oki,ok...->oi...", Jg, v), idx)
+
+
 def assemble(lay: Layout, r, Js, Jg, idx: Index, w) -> Normal:
     """Sum the local normal-equation blocks (weights w (obs, 2)) into the arrow.
 
@@ -232,10 +239,9 @@ def assemble(lay: Layout, r, Js, Jg, idx: Index, w) -> Normal:
     Jsw = Js * w[..., None]
     Jgw = Jg * w[..., None]
     D = seg(jnp.einsum("oki,okj->oij", Jsw, Js), idx.src, num_segments=S)
-    gs = seg(jnp.einsum("oki,ok->oi", Jsw, r), idx.src, num_segments=S)
+    gs, gg = _gradient(lay, Jsw, Jgw, r, idx)
     sg = jnp.einsum("oki,okj->oij", Jsw, Jg)  # (obs, ns, nl)
     gl = jnp.einsum("oki,okj->oij", Jgw, Jg)  # (obs, nl, nl)
-    gg = _global_vector(lay, jnp.einsum("oki,ok->oi", Jgw, r), idx)
     npl = lay.n_plate
     PP = seg(gl[:, :nc, :nc], idx.frame, num_segments=F)[1:]
     PP = jnp.einsum("kij,kl->kilj", PP, jnp.eye(F - 1)).reshape(npl, npl)  # block diagonal
@@ -363,8 +369,8 @@ def kkt_solve(fac: Factor, rs, rg, rc):
 
 @functools.partial(jax.jit, static_argnames=("lay", "t_df"))
 def gn_step(lay: Layout, theta_s, theta_g, data, idx, prior, cons, t_df=None):
-    """One (IRLS-)Gauss-Newton step; returns the new state, max |obs change| [rad], objective."""
-    return gn_step_factor(lay, theta_s, theta_g, data, idx, prior, cons, t_df)[:4]
+    """One (IRLS-)Gauss-Newton step; returns the new state and the largest prediction change [rad]."""
+    return gn_step_factor(lay, theta_s, theta_g, data, idx, prior, cons, t_df)[:3]
 
 
 @functools.partial(jax.jit, static_argnames=("lay", "t_df"))
@@ -377,9 +383,7 @@ def gn_step_factor(lay: Layout, theta_s, theta_g, data, idx, prior, cons, t_df=N
     w, _ = _obs_weights(r, t_df)
     nm = add_prior(assemble(lay, r, Js, Jg, idx, w), theta_s, theta_g, prior, fisher=False)
     fac, norm = factorize(nm, cons)
-    ds, dg = newton_step(fac, norm, cons, theta_s, theta_g, nm.gs, nm.gg)
-    step = _prediction_change(lay, Js, Jg, idx, ds, dg, data)
-    return theta_s + ds, theta_g + dg, step, jnp.max(jnp.abs(ds[:, :2])), fac, norm
+    return (*step_with(lay, theta_s, theta_g, data, idx, cons, fac, norm, Js, Jg, nm.gs, nm.gg), fac, norm)
 
 
 @jax.jit
@@ -417,8 +421,7 @@ def chord_step(lay: Layout, theta_s, theta_g, data, idx, prior, cons, fac: Facto
     step contracts the error by ~1e-6 at the cost of one linearisation.
     Returns the new state and the largest prediction change [rad]."""
     r, Js, Jg = linearize(lay, theta_s, theta_g, data, idx)
-    gs = jax.ops.segment_sum(jnp.einsum("oki,ok->oi", Js, r), idx.src, num_segments=lay.n_src)
-    gg = _global_vector(lay, jnp.einsum("oki,ok->oi", Jg, r), idx)
+    gs, gg = _gradient(lay, Js, Jg, r, idx)
     gs = gs + _prior_terms(theta_s, prior.kind_s, prior.loc_s, prior.scale_s, prior.df_s)[0]
     gg = gg + _prior_terms(theta_g, prior.kind_g, prior.loc_g, prior.scale_g, prior.df_g)[0]
     return step_with(lay, theta_s, theta_g, data, idx, cons, fac, norm, Js, Jg, gs, gg)
@@ -468,8 +471,7 @@ def perturbation_draws(key, lay, Js, Jg, idx, wf, prior_curv_s, prior_curv_g, fa
     k1, k2, k3 = jax.random.split(key, 3)
     O = Js.shape[0]
     xi = jax.random.normal(k1, (O, 2, n_draws)) * jnp.sqrt(wf)[..., None]
-    es = jax.ops.segment_sum(jnp.einsum("oki,okm->oim", Js, xi), idx.src, num_segments=lay.n_src)
-    eg = _global_vector(lay, jnp.einsum("oki,okm->oim", Jg, xi), idx)
+    es, eg = _gradient(lay, Js, Jg, xi, idx)
     es = es + jnp.sqrt(prior_curv_s)[..., None] * jax.random.normal(k2, es.shape)
     eg = eg + jnp.sqrt(prior_curv_g)[..., None] * jax.random.normal(k3, eg.shape)
     K = fac.lu[0].shape[0] - lay.n_global

@@ -205,7 +205,7 @@ def batched_map(lay, data: PlateData, idx: solver.Index, cons: solver.Constraint
 
         def body(_, carry):
             ts, tg, _ = carry
-            ts, tg, step, _ = solver.gn_step(lay, ts, tg, d, idx, prior, cons, t_df=t_df)
+            ts, tg, step = solver.gn_step(lay, ts, tg, d, idx, prior, cons, t_df=t_df)
             return ts, tg, step
 
         ts, tg, step = jax.lax.fori_loop(0, n_iter, body, (ts, tg, jnp.asarray(jnp.inf)))

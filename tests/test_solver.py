@@ -21,7 +21,7 @@ def test_map_converges_to_0p01_uas(flat_map):
     res = flat_map
     assert res.converged and res.n_iter <= 6
     # one more Gauss-Newton step moves no prediction by more than 0.01 uas
-    _, _, step, _ = solver.gn_step(res.layout, res.theta_s, res.theta_g, res.data, res.index, res.prior,
+    _, _, step = solver.gn_step(res.layout, res.theta_s, res.theta_g, res.data, res.index, res.prior,
                                    res.constraints.arrays())
     assert float(step) < 0.01 * C.UAS2RAD
 
@@ -125,7 +125,7 @@ def test_chord_steps_reach_the_gauss_newton_map(tiny_sim, monkeypatch):
     assert res.converged and len(n_fact) == 2 and len(n_chord) >= 1
     ts, tg = fit.initial_guess(res.layout, res.data)
     for _ in range(6):
-        ts, tg, step, _ = solver.gn_step(res.layout, ts, tg, res.data, res.index, res.prior, res.constraints.arrays())
+        ts, tg, step = solver.gn_step(res.layout, ts, tg, res.data, res.index, res.prior, res.constraints.arrays())
     assert float(step) < 1e-4 * C.UAS2RAD
     tol = 0.01 * C.UAS2RAD
     np.testing.assert_allclose(np.asarray(res.theta_s[:, :2]), np.asarray(ts[:, :2]), rtol=0, atol=tol)

@@ -18,9 +18,11 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import reference
 
-from diffastro_bayes import cards, fit, reference, simulate, solver
-from diffastro_bayes import constants as C
+from diffastro_bayes import cards, simulate
+from diffastro_bayes.infer import fit
+from diffastro_bayes.physics import constants as C
 from diffastro_bayes.plate import join_global, predict, unpack
 
 
@@ -69,7 +71,7 @@ def time_adam(sim, card, res_prior, cap_s):
     from numpyro.infer import SVI, Trace_ELBO
     from numpyro.infer.autoguide import AutoDelta
 
-    from diffastro_bayes import model
+    from diffastro_bayes.infer import model
 
     lay, data = res_prior.layout, res_prior.data
     target = np.concatenate([np.asarray(a) for a in predict(res_prior.params, data)])

@@ -23,7 +23,9 @@ import time
 import arviz as az
 import numpy as np
 
-from diffastro_bayes import cards, catalogue, fit, nuts, simulate
+from diffastro_bayes import cards, simulate
+from diffastro_bayes.infer import fit, nuts
+from diffastro_bayes.physics import catalogue
 
 
 def card_for(n_stars: int) -> dict:

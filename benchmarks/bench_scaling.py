@@ -38,7 +38,11 @@ N_DEFAULT = 312.0  # expected stars of the default card (G 10..16, n_g13 = 37)
 CHILD = r"""
 import json, resource, sys, time
 import jax
-from diffastro_bayes import cards, fit, gauge, simulate, solver
+from diffastro_bayes import cards
+from diffastro_bayes.infer import fit
+from diffastro_bayes.solver import gauge
+from diffastro_bayes import simulate
+from diffastro_bayes import solver
 
 n_stars, days, seed = float(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
 card = cards.card_from_dict({"scenario": {"n_g13": 37.0 * n_stars / %(N_DEFAULT)r}, "scan": {"n_transits": 8 * days}})

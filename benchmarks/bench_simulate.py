@@ -15,7 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffastro_bayes import cards, ephemeris, scanning, simulate
+from diffastro_bayes import cards, simulate
+from diffastro_bayes.physics import ephemeris, scanning
 
 
 def forward_inputs(card, seed=0):
@@ -26,7 +27,7 @@ def forward_inputs(card, seed=0):
     state = ephemeris.gaia_state(law.jd(law.frame_t))
     stars = simulate.Stars(*(jnp.asarray(getattr(cat, k)) for k in ("ra", "dec", "pmra", "pmdec", "parallax")))
     frame, source = (a.ravel() for a in np.meshgrid(np.arange(law.n_frames), np.arange(len(cat)), indexing="ij"))
-    geo = simulate._frame_geometry(law, source, frame, state)
+    geo = simulate.frame_geometry(law, source, frame, state)
     rows = (card["instrument"]["ccd_rows"][0], len(card["instrument"]["ccd_rows"]))
     return (stars, jnp.asarray(cal_al), jnp.asarray(cal_ac), geo, simulate.law_tuple(law), rows,
             simulate.flags_from_card(card)), len(frame)

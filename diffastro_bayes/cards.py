@@ -18,12 +18,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from . import instrument
-
-
-class CardError(ValueError):
-    """An invalid model card, with a one-line message naming the offending key."""
-
+from diffastro_bayes.errors import CardError
+from diffastro_bayes.physics import instrument
 
 _PRIOR = lambda family, scale, df=4.0: {"family": family, "scale": scale, "df": df}  # noqa: E731
 
@@ -177,7 +173,7 @@ def validate(card: dict) -> dict:
         need(sc[key] > 0, f"scenario.{key} must be positive")
     need(sc["pm_median_masyr"] < sc["pm_max_masyr"], "scenario.pm_median_masyr must be below scenario.pm_max_masyr")
     if not sc["catalogue"]:
-        from .catalogue import G_PIVOT, expected_count
+        from diffastro_bayes.physics.catalogue import G_PIVOT, expected_count
 
         need(sc["gmag_min"] < G_PIVOT, f"scenario.gmag_min must be below {G_PIVOT:g} for a synthetic field "
              "(n_g13 counts the stars from gmag_min to G = 13)")

@@ -5,6 +5,8 @@
 #     text_representation:
 #       extension: .py
 #       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -31,8 +33,10 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from diffastro_bayes import cards, fit, forecast, io, nuts, simulate
-from diffastro_bayes import constants as C
+from diffastro_bayes import cards, io, simulate
+from diffastro_bayes.analysis import forecast
+from diffastro_bayes.infer import fit, nuts
+from diffastro_bayes.physics import constants as C
 from diffastro_bayes.plate import layout_from
 
 SMALL = os.environ.get("DIFFASTRO_NB_SMALL", "0") == "1"

@@ -6,7 +6,7 @@
 #       extension: .py
 #       format_name: percent
 #       format_version: '1.3'
-#       jupytext_version: 1.19.7
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -38,7 +38,9 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from diffastro_bayes import cards, fit, io, sensitivity, simulate
+from diffastro_bayes import cards, io, simulate
+from diffastro_bayes.analysis import sensitivity
+from diffastro_bayes.infer import fit
 
 SMALL = os.environ.get("DIFFASTRO_NB_SMALL", "0") == "1"
 OVERRIDES = {"scan": {"n_transits": 4}, "scenario": {"gmag_max": 14.0}, "solver": {"n_draws": 200}} if SMALL else {}

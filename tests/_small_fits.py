@@ -13,7 +13,7 @@ _CACHE: dict = {}
 def fit_tree(sim, res):
     key = (id(sim), id(res))
     if key not in _CACHE:
-        from diffastro_bayes import fit
+        from diffastro_bayes.infer import fit
 
         _CACHE[key] = fit.fit_tree(sim, res, n_draws=N_DRAWS, seed=0)
     return _CACHE[key]

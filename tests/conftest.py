@@ -6,7 +6,8 @@ import jax
 import pytest
 
 import diffastro_bayes  # noqa: F401  (switches JAX to float64)
-from diffastro_bayes import cards, fit, simulate
+from diffastro_bayes import cards, simulate
+from diffastro_bayes.infer import fit
 
 SMALL = {"scan": {"n_transits": 4}, "scenario": {"gmag_max": 15.0}}
 """A reduced full-model scenario: 4 transits (32 frames), G < 15 (~150 stars)."""

@@ -1,4 +1,4 @@
-"""Tests for diffastro_bayes.catalogue (synthetic NEP field, ECSV/CSV I/O)."""
+"""Tests for physics.catalogue (synthetic NEP field) and io.catalogue (ECSV/CSV files)."""
 
 from __future__ import annotations
 
@@ -8,17 +8,16 @@ import os
 import numpy as np
 import pytest
 
-from diffastro_bayes.catalogue import (
+from diffastro_bayes.errors import CatalogueError
+from diffastro_bayes.io.catalogue import load_catalogue, save_catalogue
+from diffastro_bayes.physics.catalogue import (
     Catalogue,
-    CatalogueError,
     expected_count,
     in_window,
-    load_catalogue,
-    save_catalogue,
     synthetic_field,
     window_coordinates,
 )
-from diffastro_bayes.constants import DEG2RAD, MAS2RAD, MASYR2RADDAY
+from diffastro_bayes.physics.constants import DEG2RAD, MAS2RAD, MASYR2RADDAY
 
 # the paper's NEP window: 0.6 deg x 0.4 deg (0.24 deg^2)
 WINDOW = dict(

@@ -11,8 +11,8 @@ import pytest  # noqa: E402
 from astropy.coordinates import get_body_barycentric, solar_system_ephemeris  # noqa: E402
 from astropy.time import Time  # noqa: E402
 
-from diffastro_bayes.constants import AU_M, C_AU_DAY, C_M_S  # noqa: E402
-from diffastro_bayes.ephemeris import L2_HILL_FACTOR, GaiaState, gaia_state  # noqa: E402
+from diffastro_bayes.physics.constants import AU_M, C_AU_DAY, C_M_S  # noqa: E402
+from diffastro_bayes.physics.ephemeris import L2_HILL_FACTOR, GaiaState, gaia_state  # noqa: E402
 
 JD_EPSL = 2456863.9384953706  # 2014-07-25T10:31:26 TCB, start of EPSL
 K_GAUSS = 0.01720209895  # Gaussian gravitational constant: GM_sun = k^2 au^3/d^2

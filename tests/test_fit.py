@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from diffastro_bayes import cards, diagnostics, fit, simulate, solver
-from diffastro_bayes import constants as C
+from diffastro_bayes import cards, errors, simulate
+from diffastro_bayes.analysis import diagnostics
+from diffastro_bayes.infer import fit
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +55,7 @@ def test_perfect_g13_al_residuals_match_input_sigma():
 def test_too_few_stars_for_the_calibration_is_a_clear_error():
     card = cards.load_card("full_g13", ["scenario.gmag_max=12.0"])
     sim = simulate.simulate(card, seed=0)
-    with pytest.raises(solver.UnderdeterminedError, match="calibration block under-determined"):
+    with pytest.raises(errors.UnderdeterminedError, match="calibration block under-determined"):
         fit.solve_map(sim, card)
 
 

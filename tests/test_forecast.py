@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
+import _small_fits
 import numpy as np
 import pytest
 
-from diffastro_bayes import cli, diagnostics, forecast
-
-import _small_fits
+from diffastro_bayes import cli
+from diffastro_bayes.analysis import diagnostics, forecast
 
 
 @pytest.fixture(scope="module")
@@ -45,8 +45,8 @@ def test_leverages_sum_to_the_free_parameters(small_forecast, small_card):
     lay = fc.layout
     prior = solver.prior_vectors(small_card, lay)
     ss, sg = pack(lay, fc.sd)
-    ps = solver._prior_terms(ss * 0, prior.kind_s, prior.loc_s, prior.scale_s, prior.df_s)[2]
-    pg = solver._prior_terms(sg * 0, prior.kind_g, prior.loc_g, prior.scale_g, prior.df_g)[2]
+    ps = solver.prior_terms(ss * 0, prior.kind_s, prior.loc_s, prior.scale_s, prior.df_s)[2]
+    pg = solver.prior_terms(sg * 0, prior.kind_g, prior.loc_g, prior.scale_g, prior.df_g)[2]
     tr_prior = float(np.sum(ps * ss**2) + np.sum(pg * sg**2))  # normal priors: curvature independent of theta
     n_free = fc.counts["n_free"]
     assert abs(fc.effective_parameters + tr_prior - n_free) < 1e-6 * n_free

@@ -22,16 +22,18 @@ import warnings
 import numpy as np
 import pytest
 import xarray as xr
+from conftest import TINY as SMALL
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from diffastro_bayes import cards, fit, io, scanning, simulate, solver
-from diffastro_bayes.catalogue import Catalogue, CatalogueError, in_window, save_catalogue
-from diffastro_bayes.cli import _user_errors
-from diffastro_bayes.constants import DEG2RAD
+from diffastro_bayes import cards, errors, io, simulate
+from diffastro_bayes.errors import CatalogueError
+from diffastro_bayes.infer import fit
+from diffastro_bayes.io.catalogue import save_catalogue
+from diffastro_bayes.physics import scanning
+from diffastro_bayes.physics.catalogue import Catalogue, in_window
+from diffastro_bayes.physics.constants import DEG2RAD
 from diffastro_bayes.plate import data_from, layout_from
-
-from conftest import TINY as SMALL
 
 SEED = 0
 
@@ -44,7 +46,7 @@ def fuzz(n):
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 
 
-USER_ERRORS = _user_errors()
+USER_ERRORS = errors.USER_ERRORS
 
 
 def assert_one_line(err):
@@ -153,7 +155,7 @@ def test_fuzz_card_dict(mutation, base_law):
     d, changed = mutation
     try:
         card = cards.card_from_dict(d)
-    except cards.CardError as err:
+    except errors.CardError as err:
         assert_one_line(err)
         return
     # accepted: validation is idempotent and the card survives the record stored in every file
@@ -172,7 +174,7 @@ set_keys = st.one_of(st.sampled_from([".".join(p) for p, _ in LEAVES]), st.text(
 def test_fuzz_set_option(key, raw):
     try:
         card = cards.load_card(None, [f"{key}={raw}"])
-    except cards.CardError as err:
+    except errors.CardError as err:
         assert_one_line(err)
         return
     assert cards.loads(cards.dumps(card)) == card
@@ -200,7 +202,7 @@ def test_fuzz_card_file(data, tmp_path_factory):
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     try:
         card = cards.load_card(path)
-    except cards.CardError as err:
+    except errors.CardError as err:
         assert_one_line(err)
         return
     assert cards.loads(cards.dumps(card)) == card
@@ -300,7 +302,7 @@ def test_catalogue_errors_are_catalogue_errors(tmp_path):
     path = tmp_path / "bin.ecsv"
     path.write_bytes(bytes(range(256)) * 4)
     with pytest.raises(CatalogueError):
-        from diffastro_bayes.catalogue import load_catalogue
+        from diffastro_bayes.io.catalogue import load_catalogue
 
         load_catalogue(path)
 
@@ -425,7 +427,7 @@ def test_fuzz_observation_tree(ops, tiny_sim, tiny_card):
         warnings.simplefilter("always")
         try:
             res = fit.solve_map(tree, tiny_card)
-        except solver.UnderdeterminedError as err:
+        except errors.UnderdeterminedError as err:
             assert_one_line(err)
             return
     for w in caught:  # the only acceptable warning: Gauss-Newton ran out of iterations
@@ -458,5 +460,5 @@ def test_fuzz_file_bytes(data, sim_bytes, tmp_path_factory):
     try:
         tree = io.read_tree(path)
         io.validate_observations(tree, str(path))
-    except io.FileFormatError as err:
+    except errors.FileFormatError as err:
         assert_one_line(err)

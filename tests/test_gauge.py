@@ -4,9 +4,11 @@ named constraint, and the truth is compared in the same gauge."""
 import numpy as np
 import pytest
 
-from diffastro_bayes import cards, fit, gauge, solver
-from diffastro_bayes import constants as C
+from diffastro_bayes import cards, solver
+from diffastro_bayes.infer import fit
+from diffastro_bayes.physics import constants as C
 from diffastro_bayes.plate import predict, unpack
+from diffastro_bayes.solver import gauge
 
 
 @pytest.fixture(scope="module")

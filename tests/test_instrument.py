@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from diffastro_bayes import constants as C
-from diffastro_bayes import instrument
+from diffastro_bayes import errors
+from diffastro_bayes.physics import constants as C
+from diffastro_bayes.physics import instrument
 
 # Table 1 transcribed from the paper (seed text), micro-arcseconds per CCD observation
 PAPER_TABLE1 = {10: (71, 367), 11: (79, 411), 12: (60, 311), 13: (95, 493), 14: (151, 1603),
@@ -25,9 +26,9 @@ def test_noise_interpolates_log_linearly_between_magnitudes():
 
 
 def test_noise_outside_table_is_an_error_unless_extrapolating():
-    with pytest.raises(instrument.MagnitudeRangeError, match="outside the noise model"):
+    with pytest.raises(errors.MagnitudeRangeError, match="outside the noise model"):
         instrument.noise_sigma([9.5])
-    with pytest.raises(instrument.MagnitudeRangeError, match="outside the noise model"):
+    with pytest.raises(errors.MagnitudeRangeError, match="outside the noise model"):
         instrument.noise_sigma([16.01])
     al, _ = instrument.noise_sigma([17.0], allow_extrapolation=True)
     assert al[0] / C.UAS2RAD == pytest.approx(383 * 383 / 240, rel=1e-12)

@@ -7,16 +7,18 @@ no calibration; the slow test uses a simulation with calibration.
 
 from __future__ import annotations
 
-import numpy as np
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 import xarray as xr
 from numpyro.infer.util import potential_energy
 
-from diffastro_bayes import cards, fit, instrument, model, solver
-from diffastro_bayes import constants as C
-from diffastro_bayes.plate import data_from, layout_from, predict, unpack
+from diffastro_bayes import cards, solver
+from diffastro_bayes.infer import fit, model
+from diffastro_bayes.physics import constants as C
+from diffastro_bayes.physics import instrument
+from diffastro_bayes.plate import data_from, predict
 
 TOY_CARD = {"model": {"calibration": False}, "effects": {"calibration": False}}
 

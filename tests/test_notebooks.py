@@ -12,11 +12,10 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import pytest
-
 import jupytext  # the test extra installs these: a missing one is an error, not a skip
 import nbclient
 import nbformat
+import pytest
 
 NB_DIR = Path(__file__).resolve().parent.parent / "notebooks"
 ORDER = ["quickstart", "posterior_uncertainty", "prior_sensitivity"]  # the quickstart writes the shared simulation

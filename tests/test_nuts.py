@@ -16,9 +16,12 @@ from pathlib import Path
 import arviz as az
 import numpy as np
 import pytest
-
-from diffastro_bayes import cli, fit, io, nuts, solver
 from test_model import toy_card, toy_tree
+
+from diffastro_bayes import cli, errors, io
+from diffastro_bayes.cli.main import build_parser
+from diffastro_bayes.infer import fit, nuts, sbc
+from diffastro_bayes.report import sbc as report_sbc
 
 CHAINS, WARMUP, DRAWS = 2, 100, 200
 
@@ -142,7 +145,7 @@ def test_cli_solve_nuts(tmp_path, toy, toy_nuts):
     out = io.read_tree(tmp_path / "fit.nc")
     assert out["posterior"].attrs["method"] == "nuts"
     np.testing.assert_array_equal(out["posterior"]["eta0"].values, toy_nuts["posterior"]["eta0"].values)
-    assert "sbc" in cli.build_parser().format_help()
+    assert "sbc" in build_parser().format_help()
 
 
 def test_sbc_truth_lies_on_gauge_surface_with_prior_spread(toy):
@@ -150,7 +153,7 @@ def test_sbc_truth_lies_on_gauge_surface_with_prior_spread(toy):
     tree, card, res = toy
     base = nuts.flat_params(res)
     rng = np.random.default_rng(0)
-    th = np.stack([nuts.draw_truth(rng, res, base) for _ in range(400)])
+    th = np.stack([sbc.draw_truth(rng, res, base) for _ in range(400)])
     Cm = nuts.constraint_matrix(res.constraints)
     assert np.max(np.abs(th @ Cm.T)) < 1e-12 * np.max(np.abs(th[:, 2 : res.layout.n_src * 4 : 4]))
     lay = res.layout
@@ -160,8 +163,8 @@ def test_sbc_truth_lies_on_gauge_surface_with_prior_spread(toy):
     assert 0.8 < np.median(pm_sd) < 1.05
     bad = toy_card(priors={"pm": {"family": "student_t"}})
     res_bad = fit.solve_map(tree, bad)
-    with pytest.raises(nuts.SBCError):
-        nuts.draw_truth(rng, res_bad, base)
+    with pytest.raises(errors.SBCError):
+        sbc.draw_truth(rng, res_bad, base)
 
 
 def test_one_chain_reuses_the_compiled_sampler(toy, toy_nuts):
@@ -253,7 +256,7 @@ def test_parallel_chains_on_several_devices(tmp_path):
     code = textwrap.dedent(f"""
         import sys; sys.path.insert(0, {str(Path(__file__).parent)!r})
         from test_model import toy_tree, toy_card
-        from diffastro_bayes import nuts
+        from diffastro_bayes.infer import nuts
         out = nuts.fit_nuts(toy_tree(), toy_card(), chains=2, warmup=100, draws=100, progress=False)
         a = out["posterior"].attrs
         assert a["chain_method"] == "parallel" and a["n_divergent"] == 0, a
@@ -270,8 +273,8 @@ def test_sbc_reduced(tmp_path):
     """SBC on the small SBC scenario (full model with calibration, ~95 stars), 25
     simulations of whitened NUTS: every parameter's rank chi-square passes at the
     Bonferroni-corrected p > 0.01, and the ECDF-PIT plot is written."""
-    tree = nuts.run_sbc(nuts._small_card(None), 25, seed=0, progress=False)
+    tree = sbc.run_sbc(sbc.sbc_card(), 25, seed=0, progress=False)
     assert tree.attrs["n_sims"] >= 23
-    assert tree.attrs["passed"] == 1, nuts.format_sbc(tree)
-    assert nuts.plot_sbc(tree, tmp_path / "sbc.png") in ("arviz_plots.plot_ecdf_pit", "matplotlib")
+    assert tree.attrs["passed"] == 1, sbc.format_sbc(tree)
+    assert report_sbc.plot_sbc(tree, tmp_path / "sbc.png") in ("arviz_plots.plot_ecdf_pit", "matplotlib")
     assert (tmp_path / "sbc.png").stat().st_size > 1000

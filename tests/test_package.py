@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from diffastro_bayes import cards
+from diffastro_bayes import cards, errors
 
 
 def test_import_switches_jax_to_float64():
@@ -36,17 +36,17 @@ def test_paper_cards_switch_the_three_models():
 def test_card_errors_name_the_key(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[scan]\nn_transit = 4\n")
-    with pytest.raises(cards.CardError, match="unknown card key 'scan.n_transit'"):
+    with pytest.raises(errors.CardError, match="unknown card key 'scan.n_transit'"):
         cards.load_card(bad)
-    with pytest.raises(cards.CardError, match="'scan.n_transits' must be an integer"):
+    with pytest.raises(errors.CardError, match="'scan.n_transits' must be an integer"):
         cards.load_card(None, ["scan.n_transits=4.5"])
-    with pytest.raises(cards.CardError, match="scan.n_transits must be at least 1"):
+    with pytest.raises(errors.CardError, match="scan.n_transits must be at least 1"):
         cards.load_card(None, ["scan.n_transits=0"])
-    with pytest.raises(cards.CardError, match="outside the noise model"):
+    with pytest.raises(errors.CardError, match="outside the noise model"):
         cards.load_card(None, ["scenario.gmag_max=17"])
-    with pytest.raises(cards.CardError, match="noise_scale must be positive"):
+    with pytest.raises(errors.CardError, match="noise_scale must be positive"):
         cards.load_card(None, ["truth.noise_scale=-1"])
-    with pytest.raises(cards.CardError, match="no card 'nosuchcard'"):
+    with pytest.raises(errors.CardError, match="no card 'nosuchcard'"):
         cards.load_card("nosuchcard")
 
 

@@ -17,7 +17,8 @@ calibrated (docs/gauge.md, "Priors, the gauge and z-scores").
 import numpy as np
 import pytest
 
-from diffastro_bayes import cards, fit, simulate
+from diffastro_bayes import cards, simulate
+from diffastro_bayes.infer import fit
 from diffastro_bayes.plate import residuals
 
 

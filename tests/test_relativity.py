@@ -11,8 +11,8 @@ import pytest  # noqa: E402
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from diffastro_bayes.constants import C_M_S, DEG2RAD, RAD2UAS  # noqa: E402
-from diffastro_bayes.relativity import (  # noqa: E402
+from diffastro_bayes.physics.constants import C_M_S, DEG2RAD, RAD2UAS  # noqa: E402
+from diffastro_bayes.physics.relativity import (  # noqa: E402
     aberration,
     light_deflection,
     sun_deflection,

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import _small_fits
 import numpy as np
 import pandas as pd
 import pytest
 
-from diffastro_bayes import cards, cli, diagnostics, io, report
-from diffastro_bayes import constants as C
-
-import _small_fits
+from diffastro_bayes import cards, cli, io, report
+from diffastro_bayes.analysis import diagnostics
+from diffastro_bayes.physics import constants as C
 
 SPEC_COLUMNS = ["gmag_bin", "direction", "n_stars", "n_obs", "sigma_input_uas", "std_residual_uas",
                 "stability_uas", "poisson_err_uas"]

@@ -23,8 +23,9 @@ import textwrap
 import numpy as np
 import pytest
 
-from diffastro_bayes import cards, fit, io, simulate
-from diffastro_bayes import constants as C
+from diffastro_bayes import cards, io, simulate
+from diffastro_bayes.infer import fit
+from diffastro_bayes.physics import constants as C
 from diffastro_bayes.plate import predict
 
 SMALL = {"scan": {"n_transits": 4, "n_columns": 4}, "scenario": {"gmag_max": 14.0}}
@@ -86,7 +87,9 @@ CHILD = textwrap.dedent("""
     import json, os, sys
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     import numpy as np
-    from diffastro_bayes import cards, fit, io
+    from diffastro_bayes import cards
+    from diffastro_bayes.infer import fit
+    from diffastro_bayes import io
     card = cards.card_from_dict(json.loads(sys.argv[2]))
     res = fit.solve_map(io.read_tree(sys.argv[1]), card)
     np.savez(sys.argv[3], theta_s=np.asarray(res.theta_s), theta_g=np.asarray(res.theta_g),

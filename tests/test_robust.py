@@ -19,7 +19,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from diffastro_bayes import cards, fit, simulate
+from diffastro_bayes import cards, simulate
+from diffastro_bayes.infer import fit
 
 SMALL = {"scan": {"n_transits": 4, "n_columns": 4}, "scenario": {"gmag_max": 14.0}, "solver": {"max_iter": 60}}
 SEED = 0

@@ -4,8 +4,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffastro_bayes import cards, scanning
-from diffastro_bayes import constants as C
+from diffastro_bayes import cards
+from diffastro_bayes.physics import constants as C
+from diffastro_bayes.physics import scanning
 
 
 @pytest.fixture(scope="module")

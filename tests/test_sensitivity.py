@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
+import _small_fits
 import numpy as np
 import pandas as pd
 import pytest
 
-from diffastro_bayes import cli, io, sensitivity
-from diffastro_bayes import constants as C
-
-import _small_fits
+from diffastro_bayes import cli, io
+from diffastro_bayes.analysis import sensitivity
+from diffastro_bayes.physics import constants as C
 
 
 @pytest.fixture(scope="module")

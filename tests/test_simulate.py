@@ -3,10 +3,10 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
-from diffastro_bayes import constants as C
-from diffastro_bayes import ephemeris, relativity, scanning, simulate
+from diffastro_bayes import simulate
+from diffastro_bayes.physics import constants as C
+from diffastro_bayes.physics import ephemeris, relativity, scanning
 
 UAS, MAS, AS = C.UAS2RAD, C.MAS2RAD, C.AS2RAD
 
@@ -86,7 +86,7 @@ def test_second_order_aberration_is_sub_mas_to_mas():
 
 def test_forward_model_gradients_match_finite_differences(small_card):
     law = scanning.build_scan(small_card)
-    from diffastro_bayes.catalogue import synthetic_field
+    from diffastro_bayes.physics.catalogue import synthetic_field
 
     ra, dec, pa = simulate.field_window(law, simulate.zeta_reference(small_card))
     cat = synthetic_field(np.random.default_rng(1), center_ra=ra, center_dec=dec, position_angle=pa,
@@ -96,7 +96,7 @@ def test_forward_model_gradients_match_finite_differences(small_card):
     n = len(cat)
     frame = np.repeat(np.arange(0, law.n_frames, 5), n)
     source = np.tile(np.arange(n), len(np.arange(0, law.n_frames, 5)))
-    geo = simulate._frame_geometry(law, source, frame, state)
+    geo = simulate.frame_geometry(law, source, frame, state)
     cal = jnp.asarray(np.random.default_rng(2).normal(size=(2, 6, 8, 3)) * MAS)
     lt, rows = simulate.law_tuple(law), (1, 6)
 

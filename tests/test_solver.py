@@ -3,9 +3,11 @@ convergence, and its Laplace covariance against a dense inverse."""
 
 import numpy as np
 import pytest
+import reference
 
-from diffastro_bayes import cards, fit, reference, solver
-from diffastro_bayes import constants as C
+from diffastro_bayes import cards, solver
+from diffastro_bayes.infer import fit
+from diffastro_bayes.physics import constants as C
 
 FLAT = {"priors": {k: {"family": "flat"} for k in ("positions", "pm", "plate_linear", "plate_offset", "cal")}}
 FIELD = 0.3 * C.DEG2RAD  # lever arm converting a dimensionless plate constant into an angle at the field edge

@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from diffastro_bayes import cards, cli, fit, forecast, io, simulate, sweep
+from diffastro_bayes import cards, cli, errors, io
+from diffastro_bayes.analysis import forecast, sweep
+from diffastro_bayes.infer import fit
+from diffastro_bayes.physics import constants as C
 from diffastro_bayes.plate import residuals
-from diffastro_bayes import constants as C
-
 
 BASE_SEED = 0
 BATCH = 5
@@ -128,9 +129,9 @@ def test_prior_sweep(card, sim, local):
 
 
 def test_prior_sweep_refuses_other_keys(card, sim):
-    with pytest.raises(sweep.SweepError, match="may only vary"):
+    with pytest.raises(errors.SweepError, match="may only vary"):
         sweep.sweep_map(card, prior_grid={"model.likelihood": ["student_t"]}, sim=sim, progress=False)
-    with pytest.raises(cards.CardError, match="priors.pm.scale must be positive"):
+    with pytest.raises(errors.CardError, match="priors.pm.scale must be positive"):
         sweep.sweep_map(card, prior_grid={"priors.pm.scale": [-1.0]}, sim=sim, progress=False)
 
 

@@ -12,18 +12,19 @@ from __future__ import annotations
 
 import errno
 import hashlib
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 import xarray as xr
-
-from diffastro_bayes import cards, cli, io, scanning, simulate
-from diffastro_bayes.catalogue import load_catalogue, save_catalogue
-from diffastro_bayes.constants import MAS2RAD
-
 from conftest import TINY as SMALL
 from conftest import TINY_SET as SMALL_SET
+
+from diffastro_bayes import cards, cli, errors, io, simulate
+from diffastro_bayes.io.catalogue import load_catalogue, save_catalogue
+from diffastro_bayes.physics import scanning
+from diffastro_bayes.physics.constants import MAS2RAD
 
 SEED = 0
 
@@ -103,7 +104,7 @@ def test_bad_card_setting(setting, needle, tmp_path, capsys):
     rc, _, err = run(capsys, "simulate", "--set", setting, "--out", out)
     assert_clean_error(rc, err, needle)
     assert not out.exists() and not tmp_files(tmp_path)
-    with pytest.raises(cards.CardError, match="."):
+    with pytest.raises(errors.CardError, match="."):
         cards.load_card(None, [setting])
 
 
@@ -127,7 +128,7 @@ def test_bad_card_file(text, needle, tmp_path, capsys):
     before = sha(card)
     rc, _, err = run(capsys, "simulate", card, "--out", tmp_path / "x.nc")
     assert_clean_error(rc, err, needle)
-    with pytest.raises(cards.CardError):
+    with pytest.raises(errors.CardError):
         cards.load_card(card)
     assert sha(card) == before
     assert not (tmp_path / "x.nc").exists()
@@ -398,23 +399,24 @@ def test_output_path_errors(sim_file, tmp_path, capsys):
 
 
 def _failing_to_netcdf(monkeypatch, exc):
-    """Make every netCDF write put half a file on disk, then fail with ``exc``."""
+    """Make every write of an output file put half its bytes on disk, then fail with ``exc``
+    (as a full disk does half-way through)."""
     monkeypatch.undo()
-    real = xr.DataTree.to_netcdf
+    real = os.write
 
-    def broken(self, path, *args, **kwargs):
-        real(self, path, *args, **kwargs)
-        data = Path(path).read_bytes()
-        Path(path).write_bytes(data[: len(data) // 2])
+    def broken(fd, data):
+        if not os.readlink(f"/proc/self/fd/{fd}").endswith(".tmp"):
+            return real(fd, data)
+        real(fd, bytes(data[: len(data) // 2]))
         raise exc
 
-    monkeypatch.setattr(xr.DataTree, "to_netcdf", broken)
+    monkeypatch.setattr(os, "write", broken)
 
 
 def test_failed_write_leaves_no_partial_file(tiny_sim, tmp_path, monkeypatch):
     target = tmp_path / "out.nc"
     _failing_to_netcdf(monkeypatch, OSError(errno.ENOSPC, "No space left on device"))
-    with pytest.raises(io.OutputError, match="No space left on device.*unchanged"):
+    with pytest.raises(errors.OutputError, match="No space left on device.*unchanged"):
         io.write_tree(tiny_sim, target)
     assert not target.exists() and not tmp_files(tmp_path)
     # an existing output survives a failed overwrite byte for byte
@@ -422,7 +424,7 @@ def test_failed_write_leaves_no_partial_file(tiny_sim, tmp_path, monkeypatch):
     io.write_tree(tiny_sim, target)
     before = sha(target)
     _failing_to_netcdf(monkeypatch, OSError(errno.EIO, "Input/output error"))
-    with pytest.raises(io.OutputError):
+    with pytest.raises(errors.OutputError):
         io.write_tree(tiny_sim, target)
     assert sha(target) == before and not tmp_files(tmp_path)
     # an interrupt mid-write: the temporary file goes, the interrupt propagates

@@ -1,0 +1,1 @@
+"""Analyses of fits: stability tables, Fisher forecasts, prior sensitivity, sweeps."""

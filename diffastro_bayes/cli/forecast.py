@@ -1,0 +1,44 @@
+"""``diffastro forecast``."""
+
+from __future__ import annotations
+
+
+def cmd_forecast(args):
+    from diffastro_bayes import cards, io, simulate
+    from diffastro_bayes.analysis.forecast import forecast, format_forecast
+    from diffastro_bayes.infer import fit
+
+    if args.sim:
+        tree = io.read_tree(args.sim)
+        io.validate_observations(tree, args.sim)
+        if args.card is None:  # the observation file's own card, as 'diffastro solve' does
+            card = fit.recorded_card(tree)
+            if args.set:
+                cards._merge(card, cards.parse_set(args.set))
+                cards.validate(card)
+        else:
+            card = cards.load_card(args.card, args.set)
+    else:
+        card = cards.load_card(args.card, args.set)
+        tree = simulate.simulate(card, seed=args.seed)
+    fc = forecast(tree, card)
+    print(format_forecast(fc))
+    if args.csv:
+        from diffastro_bayes.io import write_csv
+
+        write_csv(args.csv, fc.blocks())
+        print(f"wrote {args.csv}")
+
+
+def add_cli(sub):
+    s = sub.add_parser("forecast", help="Fisher forecast of posterior sd and stability for a card (no fit)",
+                       description="Predict the Laplace posterior sd of every parameter block and the residual "
+                                   "std / stability per G bin from the Jacobian of the plate model at the card's "
+                                   "simulated geometry (no fit, no sampling, no truth), with the rule-of-thumb counts.")
+    s.add_argument("card", nargs="?", default=None,
+                   help="model card (default: the default card, or with --sim the card recorded in the file)")
+    s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a card entry (repeatable)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the simulated geometry (star field)")
+    s.add_argument("--sim", default=None, help="use this observation file's geometry instead of simulating")
+    s.add_argument("--csv", default=None, help="also write the per-block table to this CSV file")
+    s.set_defaults(func=cmd_forecast)

@@ -1,0 +1,90 @@
+"""``diffastro``: simulate Gaia-like EPSL observations and solve the overlapping-frame
+plate model, from the shell.  Every command is a thin layer over the Python API.
+
+Units on the command line: magnitudes in G, angles in micro-arcseconds in printed
+tables; files store internal units (rad, day) with a ``units`` attribute.
+
+Each command lives in a module of this package with an ``add_cli(subparsers)``; only the
+module of the command being run is imported, so ``diffastro --help`` does not load JAX.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import warnings
+
+COMMANDS = {
+    "simulate": ("pipeline", "simulate observations for a card"),
+    "solve": ("pipeline", "fit the plate model to an observation file"),
+    "run": ("pipeline", "simulate + MAP solve + stability summary"),
+    "report": ("report", "stability table, paper-style figures and index.html for fit files"),
+    "paper": ("report", "run the paper's experiments and compare with its findings"),
+    "forecast": ("forecast", "Fisher forecast of posterior sd and stability for a card (no fit)"),
+    "sensitivity": ("sensitivity", "power-scaling prior/likelihood sensitivity of a fit; prior-scale sweeps"),
+    "sweep": ("sweep", "many seeds or prior settings through one vmapped MAP (optionally on Dask)"),
+    "sbc": ("sbc", "simulation-based calibration of the posterior"),
+}
+"""Command -> (module of ``diffastro_bayes.cli``, one-line help shown by ``diffastro --help``)."""
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("diffastro_bayes")
+    except PackageNotFoundError:  # pragma: no cover - running from a source tree without install
+        return "unknown"
+
+
+def _command_in(argv) -> str | None:
+    for a in argv:
+        if not a.startswith("-"):
+            return a if a in COMMANDS else None
+    return None
+
+
+def build_parser(command: str | None = "*") -> argparse.ArgumentParser:
+    """The parser; ``command`` names the one whose options are built (``"*"``: all)."""
+    p = argparse.ArgumentParser(
+        prog="diffastro",
+        description="Bayesian differential astrometry of Gaia-like EPSL observations around the North "
+                    "Ecliptic Pole (Abbas et al. 2017): simulate, solve the overlapping-frame plate model, report.",
+        epilog="Cards: a path to a TOML file or the name of a shipped card (default, full_g16, perfect_g13, ...). "
+               "Any card entry can be overridden with --set key=value (e.g. --set scan.n_transits=4). "
+               "'diffastro COMMAND --help' explains each command.")
+    p.add_argument("--version", action="version", version=f"diffastro {_version()}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    modules = sorted({m for m, _ in COMMANDS.values()}) if command == "*" else (
+        [COMMANDS[command][0]] if command in COMMANDS else [])
+    for m in modules:
+        importlib.import_module(f"diffastro_bayes.cli.{m}").add_cli(sub)
+    for name, (_, help_) in COMMANDS.items():
+        if name not in sub.choices:
+            sub.add_parser(name, help=help_, add_help=False)
+    return p
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(_command_in(argv))
+    args = parser.parse_args(argv)
+    from diffastro_bayes import errors
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("default")
+            args.func(args)
+    except errors.USER_ERRORS as err:
+        print(f"diffastro {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt as err:
+        signum = getattr(err, "signum", 2)
+        print("diffastro: interrupted" + (" (SIGTERM)" if signum == 15 else ""), file=sys.stderr)
+        return 128 + signum
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

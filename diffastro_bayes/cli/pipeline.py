@@ -1,0 +1,145 @@
+"""``diffastro simulate``, ``solve`` and ``run``: the pipeline from a card to a fit."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+
+def _card(args, card_arg="card"):
+    from diffastro_bayes import cards
+
+    return cards.load_card(getattr(args, card_arg, None), args.set)
+
+
+def cmd_simulate(args):
+    from diffastro_bayes import io, simulate
+
+    card = _card(args)
+    t0 = time.perf_counter()
+    tree = simulate.simulate(card, seed=args.seed)
+    io.write_tree(tree, args.out)
+    n_obs, n_src = tree["observed_data"].sizes["obs"], tree["constant_data"].sizes["source"]
+    print(f"simulated card '{card['name']}' seed {args.seed}: {n_src} stars, {n_obs} observations "
+          f"in {time.perf_counter() - t0:.1f} s -> {args.out}")
+
+
+def solve_tree(sim, card, method="map", *, progress=True, nuts_options=None, seed=0):
+    """Solve an observation DataTree with MAP (Laplace) or NUTS; returns the fit DataTree."""
+    from diffastro_bayes import io
+    from diffastro_bayes.infer import fit
+
+    io.validate_observations(sim)
+    if method == "map":
+        res = fit.solve_map(sim, card, progress=progress)
+        return fit.fit_tree(sim, res, seed=seed)
+    from diffastro_bayes.infer import nuts
+
+    return nuts.fit_nuts(sim, card, progress=progress, seed=seed, **(nuts_options or {}))
+
+
+def cmd_solve(args):
+    from diffastro_bayes import cards, io
+    from diffastro_bayes.analysis import diagnostics
+    from diffastro_bayes.infer import fit
+
+    io.check_not_input(args.out, args.input, args.card)
+    sim = io.read_tree(args.input)
+    card = cards.load_card(args.card, args.set) if args.card else _recorded(sim, args.set)
+    opts = {k: v for k, v in (("chains", args.chains), ("warmup", args.warmup), ("draws", args.draws),
+                              ("preconditioner", args.preconditioner)) if v is not None}
+    t0 = time.perf_counter()
+    tree = solve_tree(sim, card, args.method, progress=not args.quiet, nuts_options=opts, seed=args.seed)
+    io.write_tree(tree, args.out)
+    al, ac = diagnostics.normalized_residual_std(tree)
+    print(f"{args.method} fit of {args.input} in {time.perf_counter() - t0:.1f} s -> {args.out}; "
+          f"normalised residual std AL {al:.3f}, AC {ac:.3f}")
+    del fit
+
+
+def _recorded(sim, overrides):
+    from diffastro_bayes import cards
+    from diffastro_bayes.infer import fit
+
+    card = fit.recorded_card(sim)
+    return cards.card_from_dict({**card, **{}}) if not overrides else _override(card, overrides)
+
+
+def _override(card, overrides):
+    from diffastro_bayes import cards
+
+    base = cards.card_from_dict(card)
+    cards._merge(base, cards.parse_set(overrides))
+    return cards.validate(base)
+
+
+def cmd_run(args):
+    from diffastro_bayes import io, simulate
+    from diffastro_bayes.analysis import diagnostics
+
+    card = _card(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    sim = simulate.simulate(card, seed=args.seed)
+    io.write_tree(sim, out / "sim.nc")
+    t1 = time.perf_counter()
+    tree = solve_tree(sim, card, "map", progress=not args.quiet, seed=args.seed)
+    io.write_tree(tree, out / "fit.nc")
+    t2 = time.perf_counter()
+    table = diagnostics.stability_table(tree)
+    with io.atomic_output(out / "stability.csv") as tmp:
+        table.to_csv(tmp, index=False)
+    al, ac = diagnostics.normalized_residual_std(tree)
+    n_src = sim["constant_data"].sizes["source"]
+    print(f"card '{card['name']}', seed {args.seed}: {n_src} stars, {sim['observed_data'].sizes['obs']} "
+          f"observations; simulate {t1 - t0:.1f} s, MAP {t2 - t1:.1f} s ({tree['posterior'].attrs['n_iter']} "
+          f"Gauss-Newton iterations)")
+    print(f"gauge: {tree['posterior'].attrs['gauge_constraints'].count(';') + 1} constraints; "
+          f"normalised residual std AL {al:.3f}, AC {ac:.3f}")
+    print("residual std per G bin vs input sigma [uas]:")
+    print(diagnostics.format_table(table))
+    print(f"wrote {out / 'sim.nc'}, {out / 'fit.nc'}, {out / 'stability.csv'}")
+
+
+def card_opts(sp, positional=True):
+    if positional:
+        sp.add_argument("card", nargs="?", default=None, help="model card (default: the default card)")
+    sp.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a card entry (repeatable)")
+
+
+def add_cli(sub):
+    s = sub.add_parser("simulate", help="simulate observations for a card", description=
+                       "Simulate 24 h of EPSL observations (AL/AC field angles) for a card and write a netCDF "
+                       "DataTree with observed_data, constant_data and truth groups.")
+    card_opts(s)
+    s.add_argument("--seed", type=int, default=0, help="random seed (catalogue, calibration, noise)")
+    s.add_argument("--out", required=True, help="output file (.nc)")
+    s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser("solve", help="fit the plate model to an observation file", description=
+                       "Fit the overlapping-frame plate model (Eq. 6) by MAP with Laplace uncertainties, or "
+                       "sample it with NUTS. The card defaults to the one recorded in the input file.")
+    s.add_argument("input", help="observation file from 'diffastro simulate'")
+    s.add_argument("--card", default=None, help="model card (default: the card recorded in the input)")
+    s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a card entry (repeatable)")
+    s.add_argument("--method", choices=["map", "nuts"], default="map", help="MAP + Laplace (default) or NUTS")
+    s.add_argument("--chains", type=int, default=None, help="NUTS chains (default: card nuts.chains)")
+    s.add_argument("--warmup", type=int, default=None, help="NUTS warm-up steps (default: card)")
+    s.add_argument("--draws", type=int, default=None, help="NUTS draws per chain (default: card)")
+    s.add_argument("--preconditioner", choices=["whitened", "dense_mass", "plain"], default=None,
+                   help="NUTS geometry: Laplace-whitened (default), dense mass matrix, or plain NumPyro")
+    s.add_argument("--seed", type=int, default=0, help="seed for posterior draws")
+    s.add_argument("--quiet", action="store_true", help="no progress bars")
+    s.add_argument("--out", required=True, help="output fit file (.nc)")
+    s.set_defaults(func=cmd_solve)
+
+    s = sub.add_parser("run", help="simulate + MAP solve + stability summary", description=
+                       "Simulate a card, solve it by MAP and print the residual std per G bin against the "
+                       "input sigma (AL and AC). Writes sim.nc, fit.nc and stability.csv into --out.")
+    card_opts(s)
+    s.add_argument("--seed", type=int, default=0, help="random seed")
+    s.add_argument("--out", default="diffastro_run", help="output directory (default: diffastro_run)")
+    s.add_argument("--quiet", action="store_true", help="no progress bars")
+    s.set_defaults(func=cmd_run)
+

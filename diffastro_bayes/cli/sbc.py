@@ -1,0 +1,44 @@
+"""``diffastro sbc``."""
+
+from __future__ import annotations
+
+import time
+
+
+def cmd_sbc(args):
+    from pathlib import Path
+
+    from diffastro_bayes import cards, io
+    from diffastro_bayes.infer.sbc import format_sbc, run_sbc, sbc_card
+    from diffastro_bayes.report.sbc import plot_sbc
+
+    card = cards.load_card(args.card, args.set) if args.card else sbc_card(args.set)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    tree = run_sbc(card, args.n_sims, seed=args.seed, method=args.method, warmup=args.warmup, n_ranks=args.n_ranks,
+                   progress=not args.quiet)
+    io.write_tree(tree, out / "sbc.nc")
+    how = plot_sbc(tree, out / "sbc_ecdf_pit.png")
+    print(format_sbc(tree))
+    print(f"{time.perf_counter() - t0:.0f} s; wrote {out / 'sbc.nc'}, {out / 'sbc_ecdf_pit.png'} ({how})")
+
+
+def add_cli(sub):
+    """Add ``diffastro sbc`` to the CLI."""
+    s = sub.add_parser("sbc", help="simulation-based calibration of the posterior", description=
+                       "Simulation-based calibration: draw truths from the card's priors (on the gauge surface), "
+                       "simulate data with the plate model on one simulated observation geometry, fit (MAP + "
+                       "whitened NUTS), and test the ranks of the truths within the posterior draws for uniformity "
+                       "(chi-square per parameter, Bonferroni, p > 0.01). Without a card, a small scenario is used "
+                       "(scan.n_transits = 4, scan.n_columns = 4, scenario.gmag_max = 14).")
+    s.add_argument("card", nargs="?", default=None, help="model card (default: the small SBC scenario)")
+    s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a card entry (repeatable)")
+    s.add_argument("--n-sims", type=int, default=100, help="simulated data sets (default 100)")
+    s.add_argument("--method", choices=["nuts", "laplace"], default="nuts", help="posterior draws (default nuts)")
+    s.add_argument("--warmup", type=int, default=100, help="NUTS warm-up per simulation (default 100)")
+    s.add_argument("--n-ranks", type=int, default=99, help="posterior draws per rank (default 99)")
+    s.add_argument("--seed", type=int, default=0, help="seed (geometry, truths, noise)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument("--out", default="diffastro_sbc", help="output directory (sbc.nc, sbc_ecdf_pit.png)")
+    s.set_defaults(func=cmd_sbc)

@@ -1,0 +1,89 @@
+"""``diffastro sensitivity``."""
+
+from __future__ import annotations
+
+# --- command line ------------------------------------------------------------------------------------
+
+
+def _parse_sweep(items):
+    from diffastro_bayes import errors
+
+    grid = {}
+    for item in items or []:
+        if "=" not in item:
+            raise errors.CardError(f"--sweep expects KEY=v1,v2,..., got {item!r}")
+        key, raw = item.split("=", 1)
+        vals = []
+        for tok in raw.split(","):
+            tok = tok.strip()
+            try:
+                vals.append(float(tok))
+            except ValueError:
+                vals.append(tok)
+        grid[key.strip()] = vals
+    return grid
+
+
+def cmd_sensitivity(args):
+    from diffastro_bayes import io
+    from diffastro_bayes.analysis.sensitivity import (
+        prior_sweep,
+        psense_blocks,
+        psense_view,
+        with_log_groups,
+    )
+
+    tree = io.read_tree(args.fit)
+    if not ("log_prior" in tree.children and "log_likelihood" in tree.children):
+        print("note: the file has no log_prior/log_likelihood groups; computing them from its posterior draws")
+        tree = with_log_groups(tree)
+    tab = psense_blocks(tree, args.threshold, n_noise=args.noise_shuffles)
+    n = psense_view(tree)["posterior"].sizes
+    print(f"power-scaling sensitivity of {args.fit} ({n['chain']} chain(s) x {n['draw']} draws with a pointwise "
+          f"log likelihood; threshold {args.threshold}):")
+    print(tab.to_string(index=False, float_format=lambda v: f"{v:.3g}"))
+    print("(prior/likelihood: psense above its noise floor, NaN where the draws do not resolve it; prior_share: "
+          "fraction of the Laplace posterior precision supplied by the prior)")
+    prior_sens = [b for b, d in zip(tab.block, tab.diagnosis) if d.startswith("prior")]
+    lik = [b for b, d in zip(tab.block, tab.diagnosis) if d.startswith("likelihood-dominated")]
+    print(f"prior-sensitive blocks: {', '.join(prior_sens) or 'none'}; likelihood-dominated: {', '.join(lik) or 'none'}")
+    if args.csv:
+        from diffastro_bayes.io import write_csv
+
+        write_csv(args.csv, tab)
+    if args.sweep is not None:
+        grid = _parse_sweep(args.sweep) if args.sweep else None
+        res = prior_sweep(tree, grid=grid, relative=args.relative if grid else True, log=print)
+        cols = [c for c in res.shifts.columns if not c.startswith("t_")]
+        print("\nshift of the reference positions against the baseline fit [uas, uas/yr]:")
+        print(res.shifts[cols].to_string(index=False, float_format=lambda v: f"{v:.3g}"))
+        print("\nstability per G bin of each refit [uas]:")
+        st = res.stability.pivot_table(index=["key", "value"], columns=["direction", "gmag_bin"],
+                                       values="stability_uas")
+        print(st.to_string(float_format=lambda v: f"{v:.1f}"))
+        if args.csv:
+            from diffastro_bayes.io import write_csv
+
+            stem = args.csv[:-4] if args.csv.endswith(".csv") else args.csv
+            write_csv(f"{stem}_sweep_shifts.csv", res.shifts)
+            write_csv(f"{stem}_sweep_stability.csv", res.stability)
+
+
+def add_cli(sub):
+    from diffastro_bayes.analysis.sensitivity import N_NOISE, THRESHOLD
+
+    s = sub.add_parser("sensitivity", help="power-scaling prior/likelihood sensitivity of a fit; prior-scale sweeps",
+                       description="Power-scaling sensitivity (arviz_stats.psense) of every parameter block of a fit "
+                                   "file: prior-sensitive, likelihood-dominated or in conflict. With --sweep, refit "
+                                   "the file's observations over prior scales and tabulate the shift of the "
+                                   "reference positions and the stability table.")
+    s.add_argument("fit", help="fit file from 'diffastro solve' or 'diffastro run'")
+    s.add_argument("--threshold", type=float, default=THRESHOLD, help=f"sensitivity threshold (default {THRESHOLD})")
+    s.add_argument("--noise-shuffles", type=int, default=N_NOISE,
+                   help=f"shuffles of the log groups that measure psense's noise floor (default {N_NOISE}, >= 2)")
+    s.add_argument("--sweep", nargs="*", default=None, metavar="KEY=v1,v2",
+                   help="refit over card values; no argument: the default grid (cal, pm and plate_linear prior scales "
+                        "x 0.1 and x 10); values are absolute unless --relative")
+    s.add_argument("--relative", action="store_true", help="--sweep values are factors on the card's value")
+    s.add_argument("--csv", default=None, help="write the table(s) to this CSV file (and *_sweep_*.csv)")
+    s.set_defaults(func=cmd_sensitivity)

@@ -1,0 +1,412 @@
+"""MAP frame solution with Laplace uncertainties, as a DataTree.
+
+:func:`solve_map` runs the structured Gauss-Newton of :mod:`solver` on an observation
+DataTree (only ``observed_data`` and ``constant_data`` are read) and returns a
+:class:`MapResult`; :func:`fit_tree` turns it into the fit file's DataTree, with the
+simulator's truth (when present) projected onto the fit's gauge for comparison.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import xarray as xr
+
+from diffastro_bayes import __version__, cards, errors, solver
+from diffastro_bayes.physics import constants as C
+from diffastro_bayes.physics.geometry import to_tangent
+from diffastro_bayes.plate import (
+    Layout,
+    PlateData,
+    data_from,
+    layout_from,
+    pack,
+    predict,
+    residuals,
+    unpack,
+)
+from diffastro_bayes.solver import gauge
+
+PLATE_COEFFS = ["a", "b", "c", "d", "e", "f"]
+QUAD_COEFFS = ["eta_xx", "eta_xy", "eta_yy", "zeta_xx", "zeta_xy", "zeta_yy"]
+UNITS = {"eta0": "rad", "zeta0": "rad", "pm_eta": "rad/d", "pm_zeta": "rad/d", "parallax": "rad",
+         "plate": "1 (a, b, d, e); rad (c, f)", "plate_quad": "1/rad", "cal_al": "rad", "cal_ac": "rad"}
+
+
+@dataclass
+class MapResult:
+    """Everything the MAP solution knows; arrays in internal units."""
+
+    layout: Layout
+    data: PlateData
+    index: solver.Index
+    prior: solver.PriorVec
+    constraints: solver.Constraints
+    theta_s: jax.Array
+    theta_g: jax.Array
+    cov_s: jax.Array  # (src, ns, ns)
+    cov_g: jax.Array  # (G, G)
+    n_iter: int
+    converged: bool
+    last_step_uas: float
+    t_df: float | None
+    card: dict
+    gauge: gauge.GaugeAnalysis | None = None
+
+    @property
+    def params(self) -> dict:
+        return unpack(self.layout, self.theta_s, self.theta_g)
+
+    def sd(self) -> dict:
+        """Laplace posterior standard deviation of every parameter (named arrays)."""
+        sd_s = jnp.sqrt(jnp.maximum(jnp.diagonal(self.cov_s, axis1=1, axis2=2), 0.0))
+        sd_g = jnp.sqrt(jnp.maximum(jnp.diagonal(self.cov_g), 0.0))
+        p = unpack(self.layout, sd_s, sd_g)
+        p["plate"] = p["plate"].at[0].set(0.0)
+        if "plate_quad" in p:
+            p["plate_quad"] = p["plate_quad"].at[0].set(0.0)
+        return p
+
+
+# --- checks before solving --------------------------------------------------------------
+
+
+def check_determined(lay: Layout, data: PlateData, source_id=None) -> None:
+    """Raise :class:`errors.UnderdeterminedError` naming the first block the data cannot fix."""
+    src, frame = np.asarray(data.source), np.asarray(data.frame)
+    n_obs_star = np.bincount(src, minlength=lay.n_src)
+    need = 2 if lay.pm else 1  # two epochs for a proper motion (each obs gives eta and zeta)
+    if lay.parallax:
+        need = 3
+    bad = np.flatnonzero(n_obs_star < need)
+    if len(bad):
+        sid = source_id[bad[0]] if source_id is not None else bad[0]
+        raise errors.UnderdeterminedError(
+            f"star block under-determined: source_id {sid} has {n_obs_star[bad[0]]} observations, its "
+            f"{lay.ns} parameters need at least {need}")
+    stars_per_frame = np.array([len(np.unique(src[frame == k])) for k in range(lay.n_frame)])
+    need_f = 6 if lay.quadratic else 3
+    bad = np.flatnonzero(stars_per_frame[1:] < need_f) + 1
+    if len(bad):
+        k = bad[0]
+        raise errors.UnderdeterminedError(
+            f"plate block under-determined: frame {k} has {stars_per_frame[k]} stars, its "
+            f"{lay.n_plate_coef} plate constants need at least {need_f}")
+    if lay.calibration:
+        ccd = (np.asarray(data.fov) * lay.n_rows + np.asarray(data.row)) * lay.n_cols + np.asarray(data.col)
+        n_ccd = np.bincount(ccd, minlength=2 * lay.n_rows * lay.n_cols)
+        # 3 coefficients per CCD and direction, from distinct stars spread over the CCD
+        stars_ccd = np.array([len(np.unique(src[ccd == c])) for c in range(len(n_ccd))])
+        bad = np.flatnonzero(stars_ccd < 3)
+        if len(bad):
+            c = bad[0]
+            f, rem = divmod(c, lay.n_rows * lay.n_cols)
+            r, n = divmod(rem, lay.n_cols)
+            raise errors.UnderdeterminedError(
+                f"calibration block under-determined: CCD ({['preceding', 'following'][f]} FoV, row index {r}, "
+                f"AF{n + 1}) is crossed by {stars_ccd[c]} stars ({n_ccd[c]} observations), its 3 AL + 3 AC "
+                f"coefficients need at least 3 stars; {len(bad)} of {len(n_ccd)} CCDs are short. Use a fainter "
+                "magnitude limit (more stars) or switch model.calibration off")
+
+
+# --- initialisation -----------------------------------------------------------------------
+
+
+def initial_guess(lay: Layout, data: PlateData):
+    """Data-only starting point: reference positions from the reference frame (or each
+    star's mean), per-frame affine plates fitted to them, zero pm and calibration."""
+    src, frame = np.asarray(data.source), np.asarray(data.frame)
+    x, y = (np.asarray(a) for a in to_tangent(data.eta, data.zeta, data.eta_ref))
+    S = lay.n_src
+    cnt = np.maximum(np.bincount(src, minlength=S), 1)
+    X = np.bincount(src, x, minlength=S) / cnt
+    Y = np.bincount(src, y, minlength=S) / cnt
+    in0 = frame == 0
+    X[src[in0]], Y[src[in0]] = x[in0], y[in0]
+    theta_s = np.zeros((S, lay.ns))
+    theta_s[:, 0], theta_s[:, 1] = X, Y
+    plates = np.zeros((lay.n_frame, lay.n_plate_coef))
+    for k in range(lay.n_frame):
+        m = frame == k
+        M = np.stack([x[m], y[m], np.ones(m.sum())], 1)
+        if m.sum() >= 3:
+            ca = np.linalg.lstsq(M, X[src[m]], rcond=None)[0]
+            cz = np.linalg.lstsq(M, Y[src[m]], rcond=None)[0]
+            plates[k, :6] = np.concatenate([ca, cz])
+        else:
+            plates[k, :6] = [1, 0, 0, 0, 1, 0]
+    theta_g = np.concatenate([plates[1:].reshape(-1), np.zeros(lay.n_cal)])
+    return jnp.asarray(theta_s), jnp.asarray(theta_g)
+
+
+# --- MAP ------------------------------------------------------------------------------------
+
+
+NON_GAUSSIAN_PRIORS = (solver.FAMILY_CODE["student_t"], solver.FAMILY_CODE["laplace"])
+"""Prior families whose IRLS curvature differs from their Fisher curvature."""
+
+REFACTOR_UAS = 0.1
+"""A factorisation of the normal equations serves chord steps and the Laplace covariance
+while no prediction has moved by more than this [uas] since it was formed: the Jacobian
+(partial derivatives of field angles of ~1000 arcsec) then changes by < 1e-10 relative.
+The solve is: one Gauss-Newton step from the data-only start, Gauss-Newton steps until
+the steps are this small (typically one more: the second step moves ~0.01 uas), then
+chord steps, refactorising wherever a chord step fails to contract by 10."""
+
+
+def solve_map(tree: xr.DataTree, card: dict | None = None, *, progress: bool = False) -> MapResult:
+    """MAP of the plate model and its Laplace covariance, for an observation DataTree."""
+    card = card if card is not None else recorded_card(tree)
+    lay = layout_from(tree, card)
+    data = data_from(tree)
+    source_id = np.asarray(tree["constant_data"]["source_id"].values)
+    check_determined(lay, data, source_id)
+    idx = solver.build_index(lay, data)
+    prior = solver.prior_vectors(card, lay)
+    theta_s, theta_g = initial_guess(lay, data)
+    t_df = card["model"]["student_t_df"] if card["model"]["likelihood"] == "student_t" else None
+    # Gaussian likelihood, normal/flat priors: the Gauss-Newton matrix is the Fisher matrix
+    gaussian = t_df is None and not bool(np.any(np.isin(np.asarray(prior.kind_s), NON_GAUSSIAN_PRIORS))) \
+        and not bool(np.any(np.isin(np.asarray(prior.kind_g), NON_GAUSSIAN_PRIORS)))
+    r, Js, Jg = solver.linearize(lay, theta_s, theta_g, data, idx)
+    nm_lik = solver.assemble_jit(lay, r, Js, Jg, idx, jnp.ones_like(r))
+    nm0 = nm_lik
+    if lay.parallax:
+        # within a day parallax is degenerate with proper motion star by star: it is
+        # regularised by its prior, not by a gauge constraint (docs/gauge.md)
+        _, _, curv, _ = solver.prior_terms(theta_s, prior.kind_s, prior.loc_s, prior.scale_s, prior.df_s)
+        curv = curv.at[:, : lay.ns - 1].set(0.0)
+        nm0 = nm0._replace(D=nm0.D + curv[:, :, None] * jnp.eye(lay.ns)[None])
+    red0 = solver.reduce_stars(nm0)
+    if gaussian:  # the first step's reduction, dispatched now: XLA computes it while the gauge analysis runs
+        nm = solver.add_prior(nm_lik, theta_s, theta_g, prior, fisher=False)
+        red_post = solver.reduce_stars(nm)
+    cons, analysis = gauge.analyse(lay, card, red0, np.asarray(theta_s[:, 0]), np.asarray(theta_s[:, 1]))
+    ca = cons.arrays()
+    tol = card["solver"]["tol_uas"] * C.UAS2RAD
+    converged, step, before = False, np.inf, np.inf
+    moved = np.inf  # largest prediction change since the last factorisation (sum of steps) [rad]
+    it = 0
+    bar = _progress(progress, card["solver"]["max_iter"], "Gauss-Newton")
+    for it in range(1, card["solver"]["max_iter"] + 1):
+        if gaussian and it == 1:
+            # a Gauss-Newton step from the gauge analysis' linearisation
+            fac, norm = solver.factorize_reduced(red_post, ca)
+            theta_s, theta_g, new = solver.step_with(lay, theta_s, theta_g, data, idx, ca, fac, norm, Js, Jg,
+                                                     nm.gs, nm.gg)
+            moved = 0.0
+        elif gaussian and moved <= REFACTOR_UAS * C.UAS2RAD and step <= 0.1 * before:
+            # chord step: exact gradient, the last factorisation (still valid: see REFACTOR_UAS)
+            theta_s, theta_g, new = solver.chord_step(lay, theta_s, theta_g, data, idx, prior, ca, fac, norm)
+        else:  # Gauss-Newton (IRLS for Student-t / Laplace terms) step, refactorising here
+            theta_s, theta_g, new, fac, norm = solver.gn_step_factor(lay, theta_s, theta_g, data, idx, prior, ca,
+                                                                        t_df=t_df)
+            moved = 0.0
+        before, step = step, float(new)
+        moved += step
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(step_uas=f"{step / C.UAS2RAD:.2e}")
+        if not np.isfinite(step):
+            raise errors.UnderdeterminedError(
+                "the normal equations are singular: some parameter block is not determined by the data "
+                "(check the gauge mode and the number of stars per CCD)")
+        if step < tol:
+            converged = True
+            break
+    if bar is not None:
+        bar.close()
+    if not converged:
+        warnings.warn(f"Gauss-Newton did not reach {card['solver']['tol_uas']} uas in {it} iterations "
+                      f"(last step {step / C.UAS2RAD:.3g} uas)", RuntimeWarning, stacklevel=2)
+    # the Laplace covariance needs the Fisher matrix (with the priors) at the MAP: for a
+    # Gaussian fit the last factorisation is that matrix if no prediction has moved by
+    # more than REFACTOR_UAS since; else (and for IRLS weights) it is formed at the MAP
+    if not (gaussian and converged and moved <= REFACTOR_UAS * C.UAS2RAD):
+        nm = solver.normal_at(lay, theta_s, theta_g, data, idx, prior, t_df=t_df, fisher=True, with_prior=True)
+        fac, _ = solver.factorize(nm, ca)
+    _check_rank(fac, lay, cons)
+    cov_s, cov_g = solver.covariance(fac, lay.n_global)
+    return MapResult(lay, data, idx, prior, cons, theta_s, theta_g, cov_s, cov_g, it, converged,
+                     step / C.UAS2RAD, t_df, card, analysis)
+
+
+def _check_rank(fac: solver.Factor, lay: Layout, cons: solver.Constraints) -> None:
+    """The constrained system must be non-singular; name the block of any null vector."""
+    piv = np.abs(np.diag(np.asarray(fac.lu[0])))
+    if np.all(np.isfinite(piv)) and piv.min() > 1e-10 * piv.max():
+        return  # LU pivots show a well-conditioned system; else look closer
+    R = np.asarray(fac.R)
+    ev = np.linalg.eigvalsh(0.5 * (R + R.T))
+    sv = np.sort(np.abs(ev))[::-1]
+    if sv[-1] > 1e-11 * sv[0]:
+        return
+    w, vecs = np.linalg.eigh(0.5 * (R + R.T))
+    v = np.abs(vecs[: lay.n_global, int(np.argmin(np.abs(w)))])
+    k = int(np.argmax(v))
+    if k < lay.n_plate:
+        what = f"plate constants of frame {k // lay.n_plate_coef + 1}"
+    else:
+        what = "calibration coefficients"
+    raise errors.UnderdeterminedError(
+        f"the constrained normal equations are singular (condition {sv[0] / max(sv[-1], 1e-300):.1e}); the null "
+        f"direction lives mostly in the {what}")
+
+
+def _progress(enabled, total, desc):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, leave=False)
+
+
+def recorded_card(tree: xr.DataTree) -> dict:
+    """The card recorded in a simulation or fit file."""
+    text = tree.attrs.get("card")
+    if not text:
+        raise errors.CardError("the file records no card: pass one with --card")
+    return cards.loads(text)
+
+
+# --- draws and truth in the gauge --------------------------------------------------------------
+
+
+def laplace_draws(res: MapResult, n_draws: int, seed: int = 0) -> dict:
+    """Draws from the constrained Laplace approximation (named arrays, leading dim draw)."""
+    lay = res.layout
+    r, Js, Jg = solver.linearize(lay, res.theta_s, res.theta_g, res.data, res.index)
+    _, wf = solver.obs_weights(r, res.t_df)
+    _, _, cs_f, _ = solver.prior_terms(res.theta_s, res.prior.kind_s, res.prior.loc_s, res.prior.scale_s, res.prior.df_s)
+    _, _, cg_f, _ = solver.prior_terms(res.theta_g, res.prior.kind_g, res.prior.loc_g, res.prior.scale_g, res.prior.df_g)
+    nm = solver.normal_at(lay, res.theta_s, res.theta_g, res.data, res.index, res.prior, t_df=res.t_df)
+    fac, _ = solver.factorize(nm, res.constraints.arrays())
+    key = jax.random.PRNGKey(seed)
+    out = []
+    chunk = 50
+    for start in range(0, n_draws, chunk):
+        m = min(chunk, n_draws - start)
+        key, sub = jax.random.split(key)
+        xs, xg = solver.perturbation_draws(sub, lay, Js, Jg, res.index, wf, cs_f, cg_f, fac, m)
+        out.append((jnp.moveaxis(xs, -1, 0), jnp.moveaxis(xg, -1, 0)))
+    xs = jnp.concatenate([o[0] for o in out]) + res.theta_s[None]
+    xg = jnp.concatenate([o[1] for o in out]) + res.theta_g[None]
+    return jax.vmap(lambda a, b: unpack(lay, a, b))(xs, xg)
+
+
+def truth_vectors(truth: xr.Dataset, lay: Layout):
+    """The simulator's truth packed in the plate model's layout."""
+    p = {k: jnp.asarray(truth[k].values) for k in ("eta0", "zeta0", "pm_eta", "pm_zeta", "parallax", "cal_al", "cal_ac")}
+    if lay.quadratic:
+        p["plate"] = jnp.asarray(truth["plate_quadfit_linear"].values)
+        p["plate_quad"] = jnp.asarray(truth["plate_quad"].values)
+    else:
+        p["plate"] = jnp.asarray(truth["plate"].values)
+    if not lay.pm:
+        p["pm_eta"] = p["pm_eta"] * 0
+        p["pm_zeta"] = p["pm_zeta"] * 0
+    return pack(lay, p)
+
+
+def truth_in_gauge(res: MapResult, truth: xr.Dataset, n_iter: int = 6) -> dict:
+    """The truth expressed in the fit's gauge.
+
+    The point on the gauge-constraint surface that predicts exactly what the truth
+    predicts: a constrained Gauss-Newton fit of the plate model to the truth's own
+    noise-free predictions, started at the truth (flat priors).  Along exactly null
+    directions this changes no prediction; along the nearly null ones it is the
+    closest equivalent point as measured by the data's weights."""
+    lay = res.layout
+    ts, tg = truth_vectors(truth, lay)
+    if len(res.constraints.names) == 0:
+        return unpack(lay, ts, tg)
+    pe, pz = predict(unpack(lay, ts, tg), res.data)
+    data_t = res.data._replace(eta=pe, zeta=pz)
+    # flat priors, except for parallax, which is regularised by its prior (not a gauge mode)
+    keep = jnp.zeros(lay.ns, bool).at[lay.ns - 1].set(lay.parallax)
+    flat = res.prior._replace(kind_s=jnp.where(keep[None], res.prior.kind_s, 0),
+                              kind_g=jnp.zeros_like(res.prior.kind_g))
+    for _ in range(n_iter):
+        ts, tg, step = solver.gn_step(lay, ts, tg, data_t, res.index, flat, res.constraints.arrays())
+        if float(step) < 1e-4 * C.UAS2RAD:
+            break
+    return unpack(lay, ts, tg)
+
+
+# --- the fit DataTree ------------------------------------------------------------------------------
+
+
+def _dims(name, lay):
+    if name in ("eta0", "zeta0", "pm_eta", "pm_zeta", "parallax"):
+        return ("source",)
+    if name == "plate":
+        return ("frame", "plate_coeff")
+    if name == "plate_quad":
+        return ("frame", "quad_coeff")
+    return ("fov", "ccd_row", "ccd_col", "degree")
+
+
+def _coords(tree, lay):
+    cd = tree["constant_data"]
+    return {"source": cd["source"].values, "frame": cd["frame"].values, "plate_coeff": PLATE_COEFFS,
+            "quad_coeff": QUAD_COEFFS, "fov": cd["fov"].values, "ccd_row": cd["ccd_row"].values,
+            "ccd_col": cd["ccd_col"].values, "degree": cd["degree"].values}
+
+
+def params_dataset(p: dict, lay: Layout, coords: dict, lead: tuple = (), attrs=None) -> xr.Dataset:
+    vars_ = {}
+    for k, v in p.items():
+        dims = lead + _dims(k, lay)
+        vars_[k] = xr.Variable(dims, np.asarray(v), attrs={"units": UNITS[k]})
+    used = {d for v in vars_.values() for d in v.dims}
+    c = {k: v for k, v in coords.items() if k in used}
+    for d in lead:
+        n = vars_[next(iter(vars_))].sizes[d]
+        c[d] = np.arange(n)
+    return xr.Dataset(vars_, coords=c, attrs=attrs or {})
+
+
+def fit_tree(tree: xr.DataTree, res: MapResult, *, n_draws: int | None = None, seed: int = 0) -> xr.DataTree:
+    """The fit file: posterior (Laplace draws), log_likelihood (pointwise, first 200
+    draws only: ``model.LOGLIK_DRAWS``), log_prior (per latent block, every draw),
+    point_estimate, laplace_sd, residuals, observed_data and constant_data copied
+    through, truth in the fit's gauge."""
+    lay = res.layout
+    coords = _coords(tree, lay)
+    n_draws = n_draws or res.card["solver"]["n_draws"]
+    draws = laplace_draws(res, n_draws, seed)
+    post = params_dataset({k: np.asarray(v)[None] for k, v in draws.items()}, lay, coords, ("chain", "draw"))
+    gauge_desc = "; ".join(res.constraints.names) if res.constraints.names else "none (prior-only regularisation)"
+    attrs = {"method": "map", "inference_library": "diffastro_bayes structured Gauss-Newton + Laplace",
+             "gauge_mode": res.card["gauge"]["mode"], "gauge_constraints": gauge_desc,
+             "n_iter": res.n_iter, "converged": int(res.converged), "last_step_uas": res.last_step_uas,
+             "likelihood": res.card["model"]["likelihood"]}
+    post.attrs.update(attrs)
+    point = params_dataset(res.params, lay, coords, attrs=attrs)
+    sd = params_dataset(res.sd(), lay, coords)
+    re, rz = residuals(res.params, res.data)
+    resid = xr.Dataset({"eta": xr.Variable("obs", np.asarray(re), {"units": "rad", "long_name": "observed - fitted"}),
+                        "zeta": xr.Variable("obs", np.asarray(rz), {"units": "rad", "long_name": "observed - fitted"})},
+                       coords={"obs": tree["observed_data"]["obs"].values})
+    from diffastro_bayes.infer.model import (
+        log_groups,  # numpyro is imported by model.py only
+    )
+
+    # log_prior for every draw, pointwise log_likelihood for the first model.LOGLIK_DRAWS (200)
+    log_lik, log_prior = log_groups({k: np.asarray(v)[None] for k, v in draws.items()}, lay, res.prior, res.data,
+                                    res.t_df, tree["observed_data"]["obs"].values)
+    groups = {"/": xr.Dataset(attrs={**{k: v for k, v in tree.attrs.items()}, "card": cards.dumps(res.card),
+                                     "fit_method": "map", "package_version": __version__}),
+              "posterior": post, "log_likelihood": log_lik, "log_prior": log_prior,
+              "point_estimate": point, "laplace_sd": sd, "residuals": resid,
+              "observed_data": tree["observed_data"].to_dataset(), "constant_data": tree["constant_data"].to_dataset()}
+    if "truth" in tree.children:
+        tg = truth_in_gauge(res, tree["truth"].to_dataset())
+        groups["truth"] = params_dataset(tg, lay, coords, attrs={"gauge": gauge_desc})
+        if "effects" in tree["truth"].children:
+            groups["truth/effects"] = tree["truth/effects"].to_dataset()
+    return xr.DataTree.from_dict(groups)

@@ -1,0 +1,29 @@
+"""Files: the one atomic writer, DataTree and catalogue readers, validation and file kinds."""
+
+from __future__ import annotations
+
+from .atomic import (  # noqa: F401
+    atomic_output,
+    check_not_input,
+    check_output_dir,
+    check_output_path,
+    check_outputs,
+    one_line,
+    write_bytes,
+    write_csv,
+    write_text,
+)
+from .trees import (  # noqa: F401
+    CONST_VARS,
+    MAX_FIELD_ANGLE,
+    MAX_FRAME_OFFSET,
+    MAX_SIGMA,
+    OBS_VARS,
+    read_tree,
+    validate_observations,
+    write_tree,
+)
+from .catalogue import (  # noqa: F401
+    load_catalogue,
+    save_catalogue,
+)

@@ -1,0 +1,328 @@
+"""The paper study: the twelve experiments of Abbas et al. (2017) and their findings."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import xarray as xr
+
+from diffastro_bayes import errors
+from diffastro_bayes.analysis import diagnostics
+from diffastro_bayes.errors import ReportError
+from diffastro_bayes.io.atomic import write_csv, write_text
+from diffastro_bayes.report.figures import card_kind, save_figure
+from diffastro_bayes.report.page import make_report, stability_all
+
+# --- the paper study -------------------------------------------------------------------------------
+
+PAPER_CARDS = [f"{m}_g{g}" for m in ("perfect", "linear_pm", "full") for g in (13, 14, 15, 16)]
+"""The paper's experiments, as shipped cards (``models/``)."""
+
+QUICK_CARDS = [f"{m}_g{g}" for m in ("perfect", "linear_pm", "full") for g in (13, 14)]
+QUICK_OVERRIDES = {"scan": {"n_transits": 4}, "solver": {"n_draws": 100}}
+"""``--quick``: G < 13 and 14 only, 4 transits (12 h) instead of 8, 100 Laplace draws."""
+
+PAPER_SEED = 3
+"""Default seed of the study: its synthetic field holds 38 stars with G < 13 in the window,
+the closest to the paper's 37 among seeds 0..11 (seed 0: 50, seed 1: 41, seed 5: 35)."""
+
+PAPER_OVERRIDES = {"solver": {"n_draws": 200}}
+"""Full-size study: the cards as shipped, with 200 Laplace draws per fit file (the Laplace
+sd does not depend on the number of draws; the files stay small)."""
+
+
+def run_card(name: str, overrides: dict | None = None, seed: int = 0, *, progress: bool = False,
+             fit_path=None, reuse: bool = False) -> dict:
+    """Simulate and MAP-solve one card; returns a record with the fit tree or the reason it failed.
+
+    An under-determined card (:class:`errors.UnderdeterminedError`) is a result, not a
+    failure: it is recorded with its message and the rule-of-thumb counts.  With
+    ``reuse``, an existing ``fit_path`` is read instead of simulating and solving again."""
+    from diffastro_bayes import cards, io, simulate
+    from diffastro_bayes.analysis import forecast
+    from diffastro_bayes.infer import fit
+
+    card = cards.load_card(name, overrides or None)
+    rec = {"card": name, "model": card_kind(card), "gmag_max": card["scenario"]["gmag_max"], "seed": seed,
+           "status": "ok", "message": "", "tree": None}
+    if reuse and fit_path is not None and Path(fit_path).exists():
+        tree = io.read_tree(fit_path)
+        if tree.attrs.get("card") != cards.dumps(card) or int(tree.attrs.get("seed", -1)) != seed:
+            raise ReportError(f"{fit_path} was made with another card or seed than requested; remove it or "
+                              "run without --reuse")
+        rec = record_from_fit(name, tree, seed)
+        rec.update(t_simulate_s=np.nan, t_map_s=np.nan)
+        return rec
+    t0 = time.perf_counter()
+    sim = simulate.simulate(card, seed=seed)
+    rec["t_simulate_s"] = time.perf_counter() - t0
+    _counts_into(rec, sim, card)
+    try:
+        t1 = time.perf_counter()
+        res = fit.solve_map(sim, card, progress=progress)
+        rec["t_map_s"] = time.perf_counter() - t1
+    except errors.UnderdeterminedError as err:
+        rec["status"] = "under-determined"
+        rec["message"] = str(err)
+        counts = forecast.counts_only(sim, card)
+        rec["measurements_per_free_unknown"] = counts["measurements_per_free_unknown"]
+        rec["min_stars_per_ccd"] = counts.get("min_stars_per_ccd")
+        return rec
+    rec["n_constraints"] = len(res.constraints.names)
+    tree = fit.fit_tree(sim, res, seed=seed)
+    rec["tree"] = tree
+    if fit_path is not None:
+        io.write_tree(tree, fit_path)
+    _summarise(rec, tree)
+    return rec
+
+
+def record_from_fit(name: str, tree: xr.DataTree, seed: int | None = None) -> dict:
+    """A :func:`run_card` record for an existing fit tree (its recorded card)."""
+    from diffastro_bayes.infer import fit
+
+    card = fit.recorded_card(tree)
+    rec = {"card": name, "model": card_kind(card), "gmag_max": card["scenario"]["gmag_max"],
+           "seed": int(tree.attrs.get("seed", -1)) if seed is None else seed, "status": "ok", "message": "",
+           "tree": tree}
+    _counts_into(rec, tree, card)
+    g = tree["posterior"].attrs.get("gauge_constraints", "")
+    rec["n_constraints"] = 0 if g.startswith("none") or not g else g.count(";") + 1
+    _summarise(rec, tree)
+    return rec
+
+
+def _counts_into(rec, tree, card):
+    from diffastro_bayes.plate import layout_from
+
+    cd = tree["constant_data"]
+    lay = layout_from(tree, card)
+    rec["n_stars"] = int(cd.sizes["source"])
+    rec["n_stars_g13"] = int(np.sum(np.asarray(cd["gmag"].values) < 13.0))
+    rec["n_obs"] = int(cd.sizes["obs"])
+    rec["n_unknowns"] = int(lay.n_params)
+    rec["n_cal_unknowns"] = int(lay.n_cal)
+
+
+def _summarise(rec: dict, tree: xr.DataTree) -> None:
+    """Residual statistics of a fit and its Fisher forecast, into a run record."""
+    from diffastro_bayes.analysis import forecast
+
+    al, ac = diagnostics.normalized_residual_std(tree)
+    rec["norm_std_al"], rec["norm_std_ac"] = al, ac
+    fc = forecast.forecast(tree)
+    rec["forecast"] = fc
+    h = fc.leverage
+    # residual / sigma keeps the variance 1 - h (leverage h): the degrees-of-freedom expectation
+    rec["expected_norm_std_al"] = float(np.sqrt(np.mean(1.0 - h[:, 0])))
+    rec["expected_norm_std_ac"] = float(np.sqrt(np.mean(1.0 - h[:, 1])))
+    rec["effective_parameters"] = fc.effective_parameters
+    rec["measurements_per_free_unknown"] = fc.counts["measurements_per_free_unknown"]
+    rec["min_stars_per_ccd"] = fc.counts.get("min_stars_per_ccd")
+    tab = diagnostics.stability_table(tree)
+    for d in ("AL", "AC"):
+        t = tab[tab.direction == d]
+        rec[f"max_stability_{d.lower()}_uas"] = float(t.stability_uas.max())
+        rec[f"median_stability_{d.lower()}_uas"] = float(t.stability_uas.median())
+        rec[f"max_stability_over_err_{d.lower()}"] = float((t.stability_uas / t.poisson_err_uas).max())
+        rec[f"median_stability_over_sigma_{d.lower()}"] = float((t.stability_uas / t.sigma_input_uas).median())
+
+
+def _fmt(v, spec=".2f"):
+    return "—" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, spec)
+
+
+def paper_findings(records: dict) -> pd.DataFrame:
+    """Our numbers next to the findings of Abbas et al. (2017), with the criterion used.
+
+    ``records``: card name -> :func:`run_card` record.  Only the cards present are judged."""
+    ok = {k: r for k, r in records.items() if r["status"] == "ok"}
+    rows = []
+
+    def add(finding, paper, ours, criterion, verdict):
+        rows.append({"finding": finding, "paper": paper, "this package": ours, "criterion": criterion,
+                     "reproduced": verdict})
+
+    perfect13 = [k for k in ok if k.startswith("perfect_g13")]
+    if perfect13:
+        r = ok[perfect13[0]]
+        add("perfect instrument (relativistic effects only), G < 13",
+            "µas AL stability with ~37 stars",
+            f"{r['n_stars']} stars; AL |std - σ| ≤ {r['max_stability_al_uas']:.1f} µas per G bin "
+            f"(≤ {r['max_stability_over_err_al']:.2f} Poisson errors); std(r/σ) AL {r['norm_std_al']:.3f}",
+            "every AL bin within 2 Poisson errors of σ", "yes" if r["max_stability_over_err_al"] < 2 else "no")
+    full = sorted(k for k in records if k.startswith("full_g"))
+    if full:
+        status = "; ".join(
+            f"G<{records[k]['gmag_max']:g}: {records[k]['n_stars']} stars, "
+            + ("solved" if records[k]["status"] == "ok" else "UNDER-DETERMINED")
+            for k in full)
+        first_ok = next((records[k]["gmag_max"] for k in full if records[k]["status"] == "ok"), None)
+        bad = [records[k]["gmag_max"] for k in full if records[k]["status"] != "ok"]
+        n_cal = next((records[k]["n_cal_unknowns"] for k in full if records[k]["status"] == "ok"), None)
+        ours = f"{status}; {n_cal} calibration unknowns" if n_cal is not None else status
+        verdict = "yes" if (13.0 in bad and first_ok == 14.0 and all(b < 14 for b in bad)) else (
+            "partly" if (bad and first_ok is not None) else "no")
+        add("full linear model, 576 calibration unknowns: minimum sample",
+            "needs ≥ ~50 stars / as many stars as CCDs: well posed only from G < 14 on",
+            ours, "G < 13 under-determined, G < 14.. solved", verdict)
+        fulls = [k for k in full if records[k]["status"] == "ok"]
+        if fulls:
+            worst = max(ok[k]["max_stability_over_err_al"] for k in fulls)
+            amax = max(ok[k]["max_stability_al_uas"] for k in fulls)
+            add("full linear model stays stable in AL", "µas AL stability at G < 14, 15, 16 with 576 more unknowns",
+                f"AL |std - σ| ≤ {amax:.1f} µas per G bin (≤ {worst:.2f} Poisson errors) in "
+                + ", ".join(f"G<{ok[k]['gmag_max']:g}" for k in fulls),
+                "every AL bin within 2 Poisson errors of σ", "yes" if worst < 2 else "no")
+            ratio = [ok[k]["median_stability_ac_uas"] / max(ok[k]["median_stability_al_uas"], 1e-12) for k in fulls]
+            rel = [(ok[k]["median_stability_over_sigma_ac"], ok[k]["median_stability_over_sigma_al"]) for k in fulls]
+            add("AC less stable than AL (full model)", "AC less stable, less precise AC positions",
+                "median AC/AL stability " + ", ".join(f"{x:.1f}x" for x in ratio)
+                + " (relative to σ: " + ", ".join(f"{a:.3f} vs {b:.3f}" for a, b in rel) + ")",
+                "median AC stability > median AL stability [µas] in every full fit",
+                "yes" if all(x > 1 for x in ratio) else "no")
+            k16 = fulls[-1]
+            r = ok[k16]
+            tol = 3.0 / np.sqrt(2.0 * r["n_obs"])
+            dev = max(abs(r[f"norm_std_{d}"] - r[f"expected_norm_std_{d}"]) for d in ("al", "ac"))
+            add(f"fully linear model is sufficient (Figs. 5, 6), G < {r['gmag_max']:g}",
+                "residual std per G bin agrees with the input σ; normalised residuals Gaussian",
+                f"std(r/σ) AL {r['norm_std_al']:.3f}, AC {r['norm_std_ac']:.3f}; expected from the degrees of "
+                f"freedom (mean leverage) {r['expected_norm_std_al']:.3f}, {r['expected_norm_std_ac']:.3f}",
+                f"within 3/sqrt(2 n_obs) = {tol:.3f} of the expectation in AL and AC",
+                "yes" if dev < tol else "no")
+    lin = sorted(k for k in ok if k.startswith("linear_pm"))
+    if lin:
+        worst = max(ok[k]["max_stability_over_err_al"] for k in lin)
+        add("linear model with proper motions (perfect instrument)", "(not tabulated; Fig. 5-type agreement)",
+            ", ".join(f"G<{ok[k]['gmag_max']:g}: std(r/σ) AL {ok[k]['norm_std_al']:.3f}" for k in lin)
+            + f"; AL bins ≤ {worst:.2f} Poisson errors", "every AL bin within 2 Poisson errors of σ",
+            "yes" if worst < 2 else "no")
+    return pd.DataFrame(rows)
+
+
+RUN_COLUMNS = ["card", "model", "gmag_max", "seed", "status", "n_stars", "n_stars_g13", "n_obs", "n_unknowns",
+               "n_cal_unknowns", "n_constraints", "measurements_per_free_unknown", "min_stars_per_ccd",
+               "effective_parameters",
+               "norm_std_al", "norm_std_ac", "expected_norm_std_al", "expected_norm_std_ac", "max_stability_al_uas",
+               "max_stability_ac_uas", "max_stability_over_err_al", "max_stability_over_err_ac",
+               "t_simulate_s", "t_map_s", "message"]
+
+
+def run_paper(out_dir, *, quick: bool = False, seed: int = PAPER_SEED, cards_list=None,
+              overrides: list | None = None, progress: bool = False, write_fits: bool = True, reuse: bool = False,
+              log=print) -> dict:
+    """Run the paper's experiments and write the comparison table and the figures.
+
+    Writes ``paper.md`` (table + figures), ``paper_findings.csv``, ``paper_runs.csv``,
+    ``stability.csv`` (all fits), the report figures (Figs. 5 and 7 overlay the faintest
+    perfect-instrument and full-model fits, as the paper; Figs. 3, 4 and 6 show the
+    faintest full-model fit), ``fig_forecast.png``, ``index.html`` and, unless
+    ``write_fits`` is false, ``fits/<card>.nc``.  Returns the records."""
+    from diffastro_bayes import cards
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    names = list(cards_list or (QUICK_CARDS if quick else PAPER_CARDS))
+    base = QUICK_OVERRIDES if quick else PAPER_OVERRIDES
+    ov = _deep_merge(base, cards.parse_set(overrides) if overrides else {})
+    if write_fits:
+        (out / "fits").mkdir(exist_ok=True)
+    records = {}
+    for name in names:
+        t0 = time.perf_counter()
+        rec = run_card(name, ov, seed, progress=progress,
+                       fit_path=(out / "fits" / f"{name}.nc") if (write_fits or reuse) else None, reuse=reuse)
+        records[name] = rec
+        if log:
+            extra_txt = (f"std(r/σ) AL {rec['norm_std_al']:.3f} AC {rec['norm_std_ac']:.3f}" if rec["status"] == "ok"
+                         else rec["message"].split(":")[0])
+            log(f"{name}: {rec['n_stars']} stars, {rec['status']} ({extra_txt}) in {time.perf_counter() - t0:.0f} s")
+    runs = pd.DataFrame([{c: r.get(c) for c in RUN_COLUMNS} for r in records.values()])
+    findings = paper_findings(records)
+    write_csv(out / "paper_runs.csv", runs)
+    write_csv(out / "paper_findings.csv", findings)
+    ok = {k: r["tree"] for k, r in records.items() if r["status"] == "ok"}
+    written = {}
+    forecast_fig = None
+    if ok:
+        faintest = {}
+        for k, t in ok.items():
+            kind = records[k]["model"]
+            if kind not in faintest or records[k]["gmag_max"] > records[faintest[kind]]["gmag_max"]:
+                faintest[kind] = k
+        # Figs. 5 and 7 of the paper overlay the perfect instrument and the full model
+        kinds = ("perfect", "full") if {"perfect", "full"} <= set(faintest) else ("perfect", "linear_pm", "full")
+        order = [faintest[k] for k in kinds if k in faintest]
+        overlay = [ok[k] for k in order]
+        full_key = faintest.get("full", order[-1])
+        fits_all = stability_all(ok)
+        from diffastro_bayes.analysis import forecast
+
+        fc = forecast.forecast_vs_fits({k: records[k] for k in ok})
+        fc.attrs["unsolved"] = [(r["model"], r["gmag_max"], r["measurements_per_free_unknown"],
+                                 r.get("min_stars_per_ccd")) for r in records.values() if r["status"] != "ok"]
+        write_csv(out / "forecast_vs_fit.csv", fc)
+        forecast_fig = save_figure(forecast.figure_forecast(fc), out / "fig_forecast.png")
+        extra_html = ["<h2>The paper's findings</h2>", findings.to_html(index=False, border=0, escape=True),
+                      "<p>Runs: <a href='paper_runs.csv'>paper_runs.csv</a>; Markdown: <a href='paper.md'>paper.md"
+                      "</a>.</p>",
+                      "<figure><img src='fig_forecast.png' alt='fig_forecast.png'><figcaption>Fisher forecast (no fit) "
+                      "against the Laplace sd of the fits and the rms MAP error, over the magnitude limits; data per "
+                      "unknown and calibration coverage with the under-determined cards.</figcaption></figure>"]
+        written = make_report(overlay, out, labels=order, field_fit=full_key, effects_fit=full_key,
+                              extra_sections=extra_html)
+        # stability.csv of make_report holds the overlaid fits; the study's holds all of them
+        write_csv(out / "stability.csv", fits_all)
+    md = _paper_md(findings, runs, written, quick, seed, ov, forecast_fig)
+    write_text(out / "paper.md", md)
+    return records
+
+
+def _deep_merge(a: dict, b: dict) -> dict:
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in a.items()}
+    for k, v in b.items():
+        out[k] = _deep_merge(out.get(k, {}), v) if isinstance(v, dict) else v
+    return out
+
+
+def _md_table(df: pd.DataFrame) -> str:
+    cols = list(df.columns)
+    esc = lambda v: str(v).replace("|", "\\|").replace("\n", " ")  # noqa: E731
+    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    for _, row in df.iterrows():
+        lines.append("| " + " | ".join(esc(row[c]) for c in cols) + " |")
+    return "\n".join(lines)
+
+
+def _paper_md(findings, runs, written, quick, seed, overrides, forecast_fig) -> str:
+    short = runs[["card", "status", "n_stars", "n_obs", "n_unknowns", "norm_std_al", "norm_std_ac",
+                  "max_stability_al_uas", "max_stability_ac_uas"]].copy()
+    for c in ("norm_std_al", "norm_std_ac"):
+        short[c] = short[c].map(lambda v: _fmt(v, ".3f"))
+    for c in ("max_stability_al_uas", "max_stability_ac_uas"):
+        short[c] = short[c].map(lambda v: _fmt(v, ".1f"))
+    for c in ("n_unknowns",):
+        short[c] = short[c].map(lambda v: "—" if v is None or (isinstance(v, float) and np.isnan(v)) else int(v))
+    size = ("**quick** (reduced: " + ", ".join(f"{k}.{kk}={vv}" for k, v in overrides.items() for kk, vv in v.items())
+            + ")") if quick else "full size (" + ", ".join(
+                f"{k}.{kk}={vv}" for k, v in overrides.items() for kk, vv in v.items()) + ")"
+    parts = [f"# Abbas et al. (2017) reproduced with diffastro_bayes\n",
+             f"Produced by `diffastro paper{' --quick' if quick else ''} --seed {seed}`; {size}. "
+             "MAP + Laplace fits of the shipped cards; stabilities |std(residual) − σ| in µas per G bin, "
+             "Poisson errors std/√n_stars.\n",
+             "## Findings\n", _md_table(findings), "\n",
+             "## Runs\n", _md_table(short), "\n"]
+    figs = [n for n in written if n.endswith(".png")]
+    if forecast_fig is not None:
+        figs.append(Path(forecast_fig).name)
+    if figs:
+        parts.append("## Figures\n")
+        for n in figs:
+            parts.append(f"![{n}]({n})\n")
+    return "\n".join(parts)
+
+

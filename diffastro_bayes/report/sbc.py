@@ -1,0 +1,43 @@
+"""The SBC figure: ECDF-PIT of the ranks."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import xarray as xr
+
+
+def plot_sbc(tree: xr.DataTree, path) -> str:
+    """ECDF-PIT plot of the SBC ranks (arviz_plots, falling back to matplotlib); returns
+    what drew it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    try:
+        import arviz_plots as azp
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            pc = azp.plot_ecdf_pit(tree, group="prior_sbc", var_names=["pit"], backend="matplotlib")
+        pc.savefig(path) if hasattr(pc, "savefig") else pc.viz["chart"].item().savefig(path)
+        plt.close("all")
+        return "arviz_plots.plot_ecdf_pit"
+    except Exception as err:  # noqa: BLE001 - any plotting failure falls back to matplotlib
+        warnings.warn(f"arviz_plots ECDF-PIT plot failed ({err}); using matplotlib", RuntimeWarning, stacklevel=2)
+    pit = tree["prior_sbc"]["pit"].values[0]
+    n = pit.shape[0]
+    x = np.linspace(0, 1, 201)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for j in range(pit.shape[1]):
+        ax.plot(x, (pit[:, j][None] <= x[:, None]).mean(1) - x, lw=0.8, alpha=0.6)
+    band = 1.36 / np.sqrt(n)  # 95 % Kolmogorov-Smirnov band for one ECDF
+    ax.fill_between(x, -band, band, color="0.85", zorder=0)
+    ax.set(xlabel="PIT", ylabel="ECDF - uniform", title="SBC ECDF difference")
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return "matplotlib"
+
+

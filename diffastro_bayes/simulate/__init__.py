@@ -1,0 +1,28 @@
+"""The simulator: a pure, jitted JAX forward model of Gaia-like EPSL observations and the
+simulation DataTree.  Imports only the physics (never the analyst's plate model)."""
+
+from __future__ import annotations
+
+from .forward import (  # noqa: F401
+    EFFECTS,
+    FOV_LABELS,
+    Flags,
+    Geometry,
+    PLATE_COEFFS,
+    QUAD_COEFFS,
+    Stars,
+    draw_calibration,
+    field_rotation_rate,
+    field_window,
+    frame_geometry,
+    flags_from_card,
+    forward,
+    forward_jit,
+    law_tuple,
+    make_catalogue,
+    proper_direction,
+    simulate,
+    snapshot,
+    star_direction,
+    zeta_reference,
+)

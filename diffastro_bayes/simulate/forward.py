@@ -1,0 +1,512 @@
+"""Gaia-like EPSL simulator: a pure, jitted, differentiable JAX forward model.
+
+For every (star, frame) pair the forward model finds the time at which the star's
+proper direction crosses the (calibrated) fiducial line of the frame's CCD column,
+by Newton iteration on ``eta(t) = eta_n + C_AL(mu)`` (``d eta/dt = -omega``), and
+returns what the analyst measures (``../shared/PHYSICS.md`` sec. 2 and 6):
+
+* AL: ``eta_obs = eta_n + omega (t_obs - t_frame)``, the transit time turned into
+  an along-scan field angle at the frame epoch (the NEP's crossing, as in the paper);
+* AC: ``zeta_obs = zeta_nominal(mu)``, the nominal field angle of the AC pixel
+  coordinate ``mu`` at which the star crossed.
+
+Both differ from the true field angles by the calibration ``C(mu)`` (shifted
+Legendre series of degree 0..2 per CCD and field of view).  The chain for the
+direction is: catalogue position + proper motion (+ parallax) -> solar light
+deflection (``erfa.ldsun``) -> stellar aberration (``erfa.ab``) -> attitude.
+
+:func:`forward` is the differentiable core (arrays in, arrays out);
+:func:`simulate` wraps it with the card, catalogue, ephemeris, noise, truth and the
+output :class:`xarray.DataTree`.  This module never imports numpyro.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import xarray as xr
+
+from diffastro_bayes import __version__, cards
+from diffastro_bayes.errors import SimulationError
+from diffastro_bayes.io.catalogue import load_catalogue
+from diffastro_bayes.physics import constants as C
+from diffastro_bayes.physics import ephemeris, instrument, relativity, scanning
+from diffastro_bayes.physics.catalogue import (
+    Catalogue,
+    in_window,
+    synthetic_field,
+)
+from diffastro_bayes.physics.geometry import rotate, to_tangent
+
+FOV_LABELS = ["preceding", "following"]
+PLATE_COEFFS = ["a", "b", "c", "d", "e", "f"]
+QUAD_COEFFS = ["eta_xx", "eta_xy", "eta_yy", "zeta_xx", "zeta_xy", "zeta_yy"]
+EFFECTS = ("aberration", "deflection", "proper_motion", "parallax", "calibration")
+
+
+class Stars(NamedTuple):
+    """Catalogue arrays [rad, rad/day]; positions at t = 0."""
+
+    ra: jax.Array
+    dec: jax.Array
+    pmra: jax.Array
+    pmdec: jax.Array
+    parallax: jax.Array
+
+
+class Geometry(NamedTuple):
+    """Per-observation geometry known before the forward model runs."""
+
+    source: jax.Array  # (obs,) star index
+    fov: jax.Array  # (obs,) 0/1
+    col: jax.Array  # (obs,) AF column, 0-based
+    t_frame: jax.Array  # (obs,) frame epoch [day]
+    eta_ref: jax.Array  # (obs,) nominal AL field angle of the column [rad]
+    r_obs: jax.Array  # (obs, 3) Gaia BCRS position at t_frame [au]
+    v_obs: jax.Array  # (obs, 3) Gaia velocity at t_frame [c]
+    a_obs: jax.Array  # (obs, 3) Gaia acceleration [c/day]
+    r_sun: jax.Array  # (obs, 3) Sun BCRS position [au]
+
+
+class Flags(NamedTuple):
+    aberration: bool = True
+    deflection: bool = True
+    proper_motion: bool = True
+    parallax: bool = False
+    calibration: bool = True
+
+
+# --- physics chain -------------------------------------------------------------------
+
+
+def star_direction(stars: Stars, idx, t_pos, r_obs, flags: Flags):
+    """Coordinate direction (observer -> star) at position epoch ``t_pos`` [day]."""
+    a, d = stars.ra[idx], stars.dec[idx]
+    ca, sa, cd, sd = jnp.cos(a), jnp.sin(a), jnp.cos(d), jnp.sin(d)
+    p = jnp.stack([cd * ca, cd * sa, sd], -1)
+    if flags.proper_motion:
+        e_a = jnp.stack([-sa, ca, jnp.zeros_like(a)], -1)
+        e_d = jnp.stack([-sd * ca, -sd * sa, cd], -1)
+        p = p + (stars.pmra[idx][..., None] * e_a + stars.pmdec[idx][..., None] * e_d) * t_pos[..., None]
+    if flags.parallax:
+        p = p - stars.parallax[idx][..., None] * r_obs
+    return p / jnp.linalg.norm(p, axis=-1, keepdims=True)
+
+
+def proper_direction(stars, geo: Geometry, t, flags: Flags, t_pos=None):
+    """Proper direction of each observation's star at time ``t`` [day]."""
+    dt = t - geo.t_frame
+    r = geo.r_obs + geo.v_obs * (C.C_AU_DAY * dt)[..., None]
+    v = geo.v_obs + geo.a_obs * dt[..., None]
+    sun_obs = r - geo.r_sun
+    em = jnp.linalg.norm(sun_obs, axis=-1)
+    e = sun_obs / em[..., None]
+    p = star_direction(stars, geo.source, t if t_pos is None else t_pos, r, flags)
+    if flags.deflection:
+        p = relativity.sun_deflection(p, e, em)
+    if flags.aberration:
+        p = relativity.aberration(p, v, em)
+    return p
+
+
+def _cal_eval(cal, fov, row_i, col, mu):
+    """Calibration [rad] of CCD (fov, row index, col) at AC coordinate mu."""
+    return jnp.sum(cal[fov, row_i, col] * instrument.legendre_star(mu), axis=-1)
+
+
+def forward(stars: Stars, cal_al, cal_ac, geo: Geometry, law: tuple, rows: tuple, flags: Flags, n_iter: int = 4):
+    """Noiseless measurements of every observation.
+
+    Parameters
+    ----------
+    stars : Stars
+        Catalogue arrays (source,) [rad, rad/day].
+    cal_al, cal_ac : Float[Array, "fov ccd_row ccd_col degree"]
+        True calibration coefficients [rad].
+    geo : Geometry
+        Per-observation geometry (obs,).
+    law : tuple
+        ``(d0, omega, omega0, nu, xi, basic_angle)`` of the scan law.
+    rows : tuple
+        ``(first_row, n_rows)``: the 1-based CCD rows carrying calibration.
+    flags : Flags
+        Effects switched on (static).
+
+    Returns
+    -------
+    dict of (obs,) arrays: ``eta``, ``zeta`` [rad] (what the analyst measures),
+    ``t`` [day] crossing time, ``mu`` [pix], ``row`` (1-based CCD row),
+    ``cal_eta``, ``cal_zeta`` [rad] (the calibration at the crossing).
+    """
+    d0, omega, omega0, nu, xi, gamma = law
+    first_row, n_rows = rows
+
+    def measure(t):
+        u = proper_direction(stars, geo, t, flags)
+        A = scanning.attitude(t, d0, omega, omega0, nu, xi)
+        eta, zeta = scanning.field_angles(u, A, geo.fov, gamma)
+        row = jax.lax.stop_gradient(instrument.row_of_zeta(zeta))
+        row_i = jnp.clip(row - first_row, 0, n_rows - 1)
+        mu0 = instrument.mu_of_zeta(zeta, row)
+        if flags.calibration:
+            # zeta = zeta_nominal(mu) + C_AC(mu): one fixed-point step is exact to ~1e-9 pix
+            mu = instrument.mu_of_zeta(zeta - _cal_eval(cal_ac, geo.fov, row_i, geo.col, mu0), row)
+            c_al = _cal_eval(cal_al, geo.fov, row_i, geo.col, mu)
+            c_ac = _cal_eval(cal_ac, geo.fov, row_i, geo.col, mu)
+        else:
+            mu, c_al, c_ac = mu0, jnp.zeros_like(eta), jnp.zeros_like(eta)
+        return eta, zeta, mu, row, c_al, c_ac
+
+    t = geo.t_frame
+    for _ in range(n_iter):
+        eta, zeta, mu, row, c_al, c_ac = measure(t)
+        t = t + (eta - geo.eta_ref - c_al) / omega
+    eta, zeta, mu, row, c_al, c_ac = measure(t)
+    t = t + (eta - geo.eta_ref - c_al) / omega
+    return {
+        "eta": geo.eta_ref + omega * (t - geo.t_frame),
+        "zeta": zeta - c_ac,
+        "t": t,
+        "mu": mu,
+        "row": row,
+        "cal_eta": c_al,
+        "cal_zeta": c_ac,
+    }
+
+
+forward_jit = jax.jit(forward, static_argnames=("law", "rows", "flags", "n_iter"))
+
+
+@functools.partial(jax.jit, static_argnames=("law", "flags"))
+def snapshot(stars, geo, t, law, flags, t_pos=None):
+    """True field angles (eta, zeta) of each observation's star at fixed time ``t``."""
+    d0, omega, omega0, nu, xi, gamma = law
+    u = proper_direction(stars, geo, t, flags, t_pos)
+    A = scanning.attitude(t, d0, omega, omega0, nu, xi)
+    return scanning.field_angles(u, A, geo.fov, gamma)
+
+
+# --- scenario assembly ---------------------------------------------------------------
+
+
+@functools.partial(jax.jit, static_argnames=("law", "flags"))
+def _effects(stars, geo, t_obs, law, flags):
+    """Size of each physical effect on (eta, zeta) at fixed crossing times, and the
+    parallax factors.  Returns ((4, 2, obs) effects, (2, obs) parallax factors)."""
+    full = jnp.stack(snapshot(stars, geo, t_obs, law, flags))
+    eff = []
+    for name in ("aberration", "deflection", "proper_motion", "parallax"):
+        if getattr(flags, name):
+            eff.append(full - jnp.stack(snapshot(stars, geo, t_obs, law, flags._replace(**{name: False}))))
+        else:
+            eff.append(jnp.zeros_like(full))
+    plx = jax.jvp(lambda p: jnp.stack(snapshot(stars._replace(parallax=p), geo, t_obs, law,
+                                                flags._replace(parallax=True))),
+                  (jnp.zeros_like(stars.ra),), (jnp.ones_like(stars.ra),))[1]
+    return jnp.stack(eff), plx
+
+
+def flags_from_card(card) -> Flags:
+    e = card["effects"]
+    return Flags(e["aberration"], e["deflection"], e["proper_motion"], e["parallax"], e["calibration"])
+
+
+def field_window(law: scanning.ScanLaw, zeta_ref: float):
+    """Centre (ra, dec) [rad] and AL position angle of the star-field window."""
+    A = np.asarray(law.attitude(0.0))
+    f = 1.0 - 2.0 * law.first_fov
+    phi = f * 0.5 * law.basic_angle + float(instrument.column_eta(0, law.column_pitch))
+    e_al = A @ np.array([-np.sin(phi), np.cos(phi), 0.0])
+    e_ac = A @ np.array([0.0, 0.0, 1.0])
+    u = np.cos(zeta_ref) * scanning.NEP_ICRS + np.sin(zeta_ref) * e_ac
+    ra, dec = np.arctan2(u[1], u[0]) % (2 * np.pi), np.arcsin(u[2])
+    north = np.array([-np.sin(dec) * np.cos(ra), -np.sin(dec) * np.sin(ra), np.cos(dec)])
+    east = np.array([-np.sin(ra), np.cos(ra), 0.0])
+    pa = np.arctan2(e_al @ east, e_al @ north)
+    return ra, dec, pa
+
+
+def zeta_reference(card) -> float:
+    """Nominal AC field angle of the centre of the calibrated CCD rows [rad]."""
+    rows = card["instrument"]["ccd_rows"]
+    return float(0.5 * (instrument.row_zeta(rows[0]) + instrument.row_zeta(rows[-1])))
+
+
+def make_catalogue(card, law, rng) -> Catalogue:
+    sc = card["scenario"]
+    ra, dec, pa = field_window(law, zeta_reference(card))
+    win = dict(center_ra=ra, center_dec=dec, position_angle=pa,
+               width_al=sc["window_al_deg"] * C.DEG2RAD, width_ac=sc["window_ac_deg"] * C.DEG2RAD)
+    if sc["catalogue"]:
+        cat = load_catalogue(sc["catalogue"])
+        inside = in_window(cat, **win)
+        if not np.all(inside):
+            bad = cat.source_id[~inside]
+            raise SimulationError(
+                f"{len(bad)} catalogue stars lie outside the {sc['window_al_deg']} x {sc['window_ac_deg']} deg "
+                f"field window (first: source_id {bad[0]}); the window is centred at "
+                f"RA {np.degrees(ra):.5f}, Dec {np.degrees(dec):.5f} deg"
+            )
+        cat = cat.select((cat.gmag >= sc["gmag_min"]) & (cat.gmag < sc["gmag_max"]))
+    else:
+        cat = synthetic_field(rng, **win, gmag_min=sc["gmag_min"], gmag_max=sc["gmag_max"], n_g13=sc["n_g13"],
+                              pm_median_masyr=sc["pm_median_masyr"], pm_sigma_ln=sc["pm_sigma_ln"],
+                              pm_max_masyr=sc["pm_max_masyr"], parallax=card["effects"]["parallax"])
+    if len(cat) == 0:
+        raise SimulationError(
+            f"the field window holds no stars with {sc['gmag_min']} <= G < {sc['gmag_max']}"
+        )
+    return cat
+
+
+def draw_calibration(card, rng):
+    """True calibration coefficients (fov, ccd_row, ccd_col, degree) [rad] for AL and AC."""
+    n_rows, n_cols = len(card["instrument"]["ccd_rows"]), card["scan"]["n_columns"]
+    sig = np.asarray(card["truth"]["calibration_sigma_mas"]) * C.MAS2RAD
+    shape = (2, n_rows, n_cols, 3)
+    if not card["effects"]["calibration"]:
+        return np.zeros(shape), np.zeros(shape)
+    return rng.normal(size=shape) * sig, rng.normal(size=shape) * sig
+
+
+def frame_geometry(law, source, frame, state) -> Geometry:
+    return Geometry(
+        source=jnp.asarray(source), fov=jnp.asarray(law.frame_fov[frame]), col=jnp.asarray(law.frame_col[frame]),
+        t_frame=jnp.asarray(law.frame_t[frame]), eta_ref=jnp.asarray(law.frame_eta_ref[frame]),
+        r_obs=jnp.asarray(state.position[frame]), v_obs=jnp.asarray(state.velocity[frame]),
+        a_obs=jnp.asarray(state.acceleration[frame]), r_sun=jnp.asarray(state.sun_position[frame]),
+    )
+
+
+def field_rotation_rate(law: scanning.ScanLaw) -> float:
+    """Nominal EPSL field rotation rate about the ecliptic pole [rad/day]: the nominal
+    Sun's longitude rate at the middle of the scenario (a scanning-law constant)."""
+    t_mid = 0.5 * (law.frame_t[0] + law.frame_t[-1])
+    return float(jax.grad(scanning.nominal_sun_longitude)(law.d0 + t_mid))
+
+
+def law_tuple(law: scanning.ScanLaw) -> tuple:
+    return (law.d0, law.omega, law.omega0, law.nu, law.xi, law.basic_angle)
+
+
+def _affine_fit(x, y, tx, ty, wx, wy, quadratic=False):
+    """Weighted LSQ of targets (tx, ty) on [x, y, 1] (+ x^2, xy, y^2): coefficients, residuals."""
+    cols = [x, y, np.ones_like(x)] + ([x * x, x * y, y * y] if quadratic else [])
+    M = np.stack(cols, -1)
+    out, res = [], []
+    for tgt, w in ((tx, wx), (ty, wy)):
+        sw = np.sqrt(w)
+        coef, *_ = np.linalg.lstsq(M * sw[:, None], tgt * sw, rcond=None)
+        out.append(coef)
+        res.append(tgt - M @ coef)
+    return out, res
+
+
+def simulate(card: dict | None = None, seed: int = 0, *, progress: bool = False) -> xr.DataTree:
+    """Simulate the observations of a card; returns the simulation DataTree.
+
+    Groups: ``observed_data`` (eta, zeta on obs), ``constant_data`` (labels, times,
+    mu, sigmas on obs; catalogue on source; frame layout on frame), ``truth`` (every
+    latent of the plate model, in the model's coordinates) and ``truth/effects``
+    (size of each effect per observation).  Root attributes record the card (TOML),
+    the seed and the package version.
+    """
+    card = cards.card_from_dict({}) if card is None else card
+    ss = np.random.SeedSequence(int(seed))
+    rng_cat, rng_cal, rng_noise = (np.random.default_rng(s) for s in ss.spawn(3))
+    law = scanning.build_scan(card)
+    flags = flags_from_card(card)
+    rows = (card["instrument"]["ccd_rows"][0], len(card["instrument"]["ccd_rows"]))
+    zeta_ref = zeta_reference(card)
+
+    cat = make_catalogue(card, law, rng_cat)
+    cal_al, cal_ac = draw_calibration(card, rng_cal)
+    state = ephemeris.gaia_state(law.jd(law.frame_t))
+    stars = Stars(*(jnp.asarray(getattr(cat, k), dtype=jnp.float64) for k in ("ra", "dec", "pmra", "pmdec", "parallax")))
+
+    n_src, n_frame = len(cat), law.n_frames
+    frame, source = (a.ravel() for a in np.meshgrid(np.arange(n_frame), np.arange(n_src), indexing="ij"))
+    geo = frame_geometry(law, source, frame, state)
+    out = {k: np.asarray(v) for k, v in forward_jit(stars, jnp.asarray(cal_al), jnp.asarray(cal_ac), geo,
+                                                       law_tuple(law), rows, flags).items()}
+
+    ok = (np.abs(out["t"] - law.frame_t[frame]) <= law.window) & (out["row"] >= rows[0]) & (out["row"] < rows[0] + rows[1])
+    if not np.any(ok):
+        raise SimulationError("no star falls on the calibrated CCD rows within the time window")
+    sel = np.flatnonzero(ok)
+    out = {k: v[sel] for k, v in out.items()}
+    frame, source = frame[sel], source[sel]
+    geo = frame_geometry(law, source, frame, state)
+
+    # noise (Table 1) and optional outliers
+    sig_al, sig_ac = instrument.noise_sigma(cat.gmag, allow_extrapolation=card["scenario"]["allow_extrapolation"])
+    sig_al, sig_ac = sig_al[source] * card["truth"]["noise_scale"], sig_ac[source] * card["truth"]["noise_scale"]
+    n_obs = len(sel)
+    if card["effects"]["noise"]:
+        n_eta, n_zeta = rng_noise.normal(size=n_obs) * sig_al, rng_noise.normal(size=n_obs) * sig_ac
+    else:
+        n_eta, n_zeta = np.zeros(n_obs), np.zeros(n_obs)
+    frac = card["truth"]["outlier_fraction"]
+    outlier = np.zeros(n_obs, bool)
+    if frac > 0:
+        outlier[rng_noise.choice(n_obs, size=int(round(frac * n_obs)), replace=False)] = True
+        k = card["truth"]["outlier_sigma"]
+        n_eta = np.where(outlier, k * sig_al * rng_noise.choice([-1.0, 1.0], n_obs), n_eta)
+        n_zeta = np.where(outlier, k * sig_ac * rng_noise.choice([-1.0, 1.0], n_obs), n_zeta)
+    eta_obs, zeta_obs = out["eta"] + n_eta, out["zeta"] + n_zeta
+    row_i = out["row"] - rows[0]
+    mu_obs = np.asarray(instrument.mu_of_zeta(zeta_obs, out["row"]))
+
+    # effects: each switched off in turn at the crossing time (true field angles), and the
+    # analyst-model parallax factors d(eta, zeta)/d(parallax), in one compiled function
+    effects, plx_factor = (np.asarray(a) for a in _effects(stars, geo, jnp.asarray(out["t"]), law_tuple(law), flags))
+    effects = dict(zip(("aberration", "deflection", "proper_motion", "parallax"), effects))
+    effects["calibration"] = -np.stack([out["cal_eta"], out["cal_zeta"]])
+    effects["noise"] = np.stack([n_eta, n_zeta])
+
+    truth = _truth(card, law, cat, stars, out, frame, source, sig_al, sig_ac, cal_al, cal_ac, zeta_ref, state, flags)
+
+    return _build_tree(card, seed, law, cat, out, frame, source, row_i, eta_obs, zeta_obs, mu_obs,
+                       sig_al, sig_ac, effects, plx_factor, truth, outlier, zeta_ref)
+
+
+def _truth(card, law, cat, stars, out, frame, source, sig_al, sig_ac, cal_al, cal_ac, zeta_ref, state, flags):
+    """Every latent of the analyst's plate model, in the model's coordinates.
+
+    ``eta0, zeta0``: the noiseless, calibrated gnomonic coordinates (``plate.to_tangent``)
+    of each star in the reference frame (frame 0; plate = identity).  ``pm_eta,
+    pm_zeta``: their time derivative for the star's true motion in the reference frame's
+    attitude, by forward-mode differentiation of the physics chain.  ``plate``: per frame, the weighted LSQ
+    affine map from the frame's noiseless calibrated coordinates onto
+    ``(eta0 + pm_eta dt, zeta0 + pm_zeta dt)`` (the best linear plate); its residual is
+    the model misfit the linear plate model cannot absorb (``effects/model_misfit``).
+    """
+    n_src, n_frame = len(cat), law.n_frames
+    x, y = to_tangent(out["eta"] + out["cal_eta"], out["zeta"] + out["cal_zeta"], law.frame_eta_ref[frame])
+    x, y = (np.asarray(a) for a in rotate(x, y, field_rotation_rate(law) * (out["t"] - law.frame_t[frame])))
+    # reference-frame geometry for every star (frame 0 epoch and attitude)
+    src = np.arange(n_src)
+    geo0 = frame_geometry(law, src, np.zeros(n_src, int), state)
+    t0 = jnp.zeros(n_src)
+    lt = law_tuple(law)
+
+    def snap(tp):
+        e, z = snapshot(stars, geo0, t0, lt, flags._replace(proper_motion=True), t_pos=tp)
+        return jnp.stack(to_tangent(e, z, law.frame_eta_ref[0]))
+
+    (eta0, zeta0), (pm_eta, pm_zeta) = (np.array(a) for a in jax.jvp(snap, (t0,), (jnp.ones(n_src),)))
+    if not flags.proper_motion:
+        pm_eta, pm_zeta = np.zeros(n_src), np.zeros(n_src)
+    in0 = frame == 0
+    eta0[source[in0]] = x[in0]
+    zeta0[source[in0]] = y[in0]
+
+    dt = out["t"] - law.frame_t[0]
+    tx = eta0[source] + pm_eta[source] * dt
+    ty = zeta0[source] + pm_zeta[source] * dt
+    w_al, w_ac = 1.0 / sig_al**2, 1.0 / sig_ac**2
+    plate = np.zeros((n_frame, 6))
+    quad = np.zeros((n_frame, 12))
+    mis = np.zeros((2, len(x)))
+    for k in range(n_frame):
+        m = frame == k
+        if m.sum() < 6:
+            continue
+        (ca, cz), (ra, rz) = _affine_fit(x[m], y[m], tx[m], ty[m], w_al[m], w_ac[m])
+        plate[k] = np.concatenate([ca, cz])
+        mis[0, m], mis[1, m] = ra, rz
+        if m.sum() >= 12:
+            (qa, qz), _ = _affine_fit(x[m], y[m], tx[m], ty[m], w_al[m], w_ac[m], quadratic=True)
+            quad[k] = np.concatenate([qa, qz])
+    plate[0] = [1, 0, 0, 0, 1, 0]
+    quad[0] = [1, 0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 0]
+    return dict(eta0=eta0, zeta0=zeta0, pm_eta=pm_eta, pm_zeta=pm_zeta, plate=plate,
+                plate_quadfit_linear=quad[:, [0, 1, 2, 6, 7, 8]], plate_quad=quad[:, [3, 4, 5, 9, 10, 11]],
+                parallax=np.asarray(cat.parallax), cal_al=cal_al, cal_ac=cal_ac, model_misfit=mis)
+
+
+def _var(dims, data, units, **attrs):
+    return xr.Variable(dims, np.asarray(data), attrs={"units": units, **attrs})
+
+
+def _build_tree(card, seed, law, cat, out, frame, source, row_i, eta_obs, zeta_obs, mu_obs,
+                sig_al, sig_ac, effects, plx_factor, truth, outlier, zeta_ref):
+    n_rows, n_cols = len(card["instrument"]["ccd_rows"]), card["scan"]["n_columns"]
+    cal_coords = {"fov": FOV_LABELS, "ccd_row": np.asarray(card["instrument"]["ccd_rows"]),
+                  "ccd_col": np.arange(1, n_cols + 1), "degree": np.arange(3)}
+    obs_coord = {"obs": np.arange(len(frame))}
+    observed = xr.Dataset(
+        {"eta": _var("obs", eta_obs, "rad", long_name="AL field angle at the frame epoch (uncalibrated)"),
+         "zeta": _var("obs", zeta_obs, "rad", long_name="AC field angle (uncalibrated)")},
+        coords=obs_coord,
+    )
+    const = xr.Dataset(
+        {
+            "source_idx": _var("obs", source.astype(np.int64), "1"),
+            "frame_idx": _var("obs", frame.astype(np.int64), "1"),
+            "transit_idx": _var("obs", law.frame_transit[frame].astype(np.int64), "1"),
+            "fov_idx": _var("obs", law.frame_fov[frame].astype(np.int64), "1"),
+            "ccd_row_idx": _var("obs", row_i.astype(np.int64), "1", long_name="index on ccd_row"),
+            "ccd_col_idx": _var("obs", law.frame_col[frame].astype(np.int64), "1", long_name="index on ccd_col"),
+            "t": _var("obs", out["t"], "d", long_name="crossing time since scan start (TCB)"),
+            "mu": _var("obs", mu_obs, "pix", long_name="AC pixel coordinate"),
+            "sigma_eta": _var("obs", sig_al, "rad"),
+            "sigma_zeta": _var("obs", sig_ac, "rad"),
+            "plx_factor_eta": _var("obs", plx_factor[0], "rad/rad", long_name="d eta / d parallax"),
+            "plx_factor_zeta": _var("obs", plx_factor[1], "rad/rad", long_name="d zeta / d parallax"),
+            "source_id": _var("source", cat.source_id.astype(np.int64), "1"),
+            "gmag": _var("source", cat.gmag, "mag"),
+            "ra": _var("source", cat.ra, "rad"),
+            "dec": _var("source", cat.dec, "rad"),
+            "frame_t": _var("frame", law.frame_t, "d", long_name="frame epoch: NEP crossing of the column"),
+            "frame_transit": _var("frame", law.frame_transit.astype(np.int64), "1"),
+            "frame_col": _var("frame", law.frame_col.astype(np.int64), "1"),
+            "frame_fov": _var("frame", law.frame_fov.astype(np.int64), "1"),
+            "frame_eta_ref": _var("frame", law.frame_eta_ref, "rad", long_name="nominal AL angle of the column"),
+            "zeta_ref": _var((), zeta_ref, "rad", long_name="nominal AC centre of the calibrated rows"),
+            "field_rotation_rate": _var((), field_rotation_rate(law), "rad/d",
+                                        long_name="nominal EPSL rotation rate about the ecliptic pole"),
+        },
+        coords={**obs_coord, "source": np.arange(len(cat)), "frame": np.arange(law.n_frames), **cal_coords},
+    )
+    cal_dims = ("fov", "ccd_row", "ccd_col", "degree")
+    tr = xr.Dataset(
+        {
+            "eta0": _var("source", truth["eta0"], "rad"),
+            "zeta0": _var("source", truth["zeta0"], "rad"),
+            "pm_eta": _var("source", truth["pm_eta"], "rad/d"),
+            "pm_zeta": _var("source", truth["pm_zeta"], "rad/d"),
+            "parallax": _var("source", truth["parallax"], "rad"),
+            "plate": _var(("frame", "plate_coeff"), truth["plate"], "1 (a, b, d, e); rad (c, f)"),
+            "plate_quadfit_linear": _var(("frame", "plate_coeff"), truth["plate_quadfit_linear"], "1 (a, b, d, e); rad (c, f)"),
+            "plate_quad": _var(("frame", "quad_coeff"), truth["plate_quad"], "1/rad"),
+            "cal_al": _var(cal_dims, truth["cal_al"], "rad"),
+            "cal_ac": _var(cal_dims, truth["cal_ac"], "rad"),
+        },
+        coords={"source": np.arange(len(cat)), "frame": np.arange(law.n_frames), "plate_coeff": PLATE_COEFFS,
+                "quad_coeff": QUAD_COEFFS, **cal_coords},
+    )
+    eff = xr.Dataset(
+        {
+            **{f"{k}_{ax}": _var("obs", v[i], "rad") for k, v in effects.items() for i, ax in enumerate(("eta", "zeta"))},
+            "model_misfit_eta": _var("obs", truth["model_misfit"][0], "rad", long_name="linear plate model misfit"),
+            "model_misfit_zeta": _var("obs", truth["model_misfit"][1], "rad", long_name="linear plate model misfit"),
+            "outlier": _var("obs", outlier.astype(np.int8), "1"),
+        },
+        coords=obs_coord,
+    )
+    root = xr.Dataset(attrs={
+        "title": "diffastro_bayes simulation",
+        "card": cards.dumps(card),
+        "card_name": card["name"],
+        "seed": int(seed),
+        "package_version": __version__,
+        "start_jd_tcb": law.start_jd,
+    })
+    return xr.DataTree.from_dict({
+        "/": root, "observed_data": observed, "constant_data": const, "truth": tr, "truth/effects": eff,
+    })

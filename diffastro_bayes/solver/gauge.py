@@ -1,0 +1,203 @@
+"""The gauge of differential astrometry: what the data cannot see, and how it is fixed.
+
+Differential (overlapping-frame) astrometry measures positions relative to the frames,
+whose plate constants are free.  Some parameter combinations change no prediction
+(exactly, or to below 1e-3 micro-arcsecond for any realistic parameter values) and
+must be fixed by a convention.  Measured on the default card (see
+``tests/test_gauge.py``, ``docs/gauge.md``) they are, per field of view ``f`` and AF
+column ``n`` (absorbed by the plate constants of every frame of that column and FoV,
+and for the reference frame's own column by the reference positions):
+
+====================  ===============================================  ==========================
+direction             physical meaning                                 constraint (default gauge)
+====================  ===============================================  ==========================
+AL offset  (f, n)     common AL shift of all CCDs of a column          sum_rows cal_al[f,:,n,0] = 0
+AL zeta-slope (f, n)  AL shift linear in zeta across the column        sum_rows (u_r c0 + c1/2) = 0
+AC offset  (f, n)     common AC shift of the column                    sum_rows cal_ac[f,:,n,0] = 0
+AC zeta-slope (f, n)  AC scale across the column                       sum_rows (u_r c0 + c1/2) = 0
+AL/AC zeta^2 (f, n)   curvature across the column (quadratic plates)   sum_rows (...)  = 0
+proper-motion field   mean pm and its gradients (6): frame drift       sum_j pm_j (1, u_j, v_j) = 0
+  (quadratic plates)  + its second derivatives (6)                     sum_j pm_j (u^2, uv, v^2) = 0
+====================  ===============================================  ==========================
+
+Parallax (``model.parallax``) is not a gauge matter but, within a day, it is degenerate
+with the proper motion star by star (the parallax factor changes almost linearly in
+time): it is regularised by its prior, which the null-space analysis includes.
+
+``u_r`` is the row's offset from the centre of the calibrated rows in units of the row
+pitch; ``(u_j, v_j)`` are the stars' positions in the reference frame (from the data,
+in units of 0.1 deg).  The slope modes are exactly null up to a second-order coupling
+with the AC calibration itself (``slope x C_AC`` ~ 1e-6 of the field), the offset
+modes are exactly null, the pm modes are null up to ``pm x gradient x dt^2``.
+The constraints fix each mode by a zero-sum convention, never by fixing a coefficient
+the data can see: calibration is relative to the mean of each column, proper motions
+are relative to the mean motion (and its linear gradient) of the field's stars.
+
+With ``gauge.mode = "prior"`` no constraint is applied and the priors alone make the
+posterior proper (prior-only regularisation; slow to sample, for comparison).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+import scipy.linalg as sla
+
+from diffastro_bayes.errors import UnderdeterminedError
+from diffastro_bayes.plate import Layout
+from diffastro_bayes.solver.normal_equations import Constraints, Reduced, reduce_stars
+
+POS_UNIT = np.radians(0.1)  # positions in the pm constraints are in units of 0.1 deg
+
+
+NULL_THRESHOLD = 1e-5
+"""Relative eigenvalue (Jacobi-scaled Schur complement) below which a direction counts as
+unseen by the data.  Measured on the default card: 96 eigenvalues lie below 3e-6 (77 of
+them below 3e-11), the next is 1.1e-3; see docs/gauge.md."""
+
+
+def candidate_rows(lay: Layout, pos_eta: np.ndarray, pos_zeta: np.ndarray):
+    """Physically named candidate gauge constraints, in order of preference.
+
+    Returns names, star rows (K, src, ns) and global rows (K, G)."""
+    S, ns, G = lay.n_src, lay.ns, lay.n_global
+    names, rows_s, rows_g = [], [], []
+
+    def add(name, cs=None, cg=None):
+        names.append(name)
+        rows_s.append(np.zeros((S, ns)) if cs is None else cs)
+        rows_g.append(np.zeros(G) if cg is None else cg)
+
+    if lay.pm:
+        u, v = pos_eta / POS_UNIT, pos_zeta / POS_UNIT
+        field = [("mean", np.ones(S)), ("d/d eta0", u), ("d/d zeta0", v)]
+        if lay.quadratic:  # quadratic plate terms drifting in time absorb a quadratic pm field
+            field += [("d2/d eta0^2", u * u), ("d2/d eta0 d zeta0", u * v), ("d2/d zeta0^2", v * v)]
+        for comp, k in (("eta", 2), ("zeta", 3)):
+            for label, w in field:
+                cs = np.zeros((S, ns))
+                cs[:, k] = w / S
+                add(f"pm_{comp} {label}", cs=cs)
+    if lay.calibration:
+        ur = np.arange(lay.n_rows) - 0.5 * (lay.n_rows - 1)
+        modes = [("offset", np.stack([np.ones_like(ur), 0 * ur, 0 * ur], 1)),
+                 ("zeta-slope", np.stack([ur, 0.5 + 0 * ur, 0 * ur], 1))]
+        if lay.quadratic:
+            modes.append(("zeta^2", np.stack([ur**2 + 1.0 / 12.0, ur, 1.0 / 6.0 + 0 * ur], 1)))
+        fov_name = ("preceding", "following")
+
+        def base(d, f, r, n):
+            return lay.n_plate + d * lay.n_cal_one + ((f * lay.n_rows + r) * lay.n_cols + n) * 3
+
+        for d, direction in enumerate(("al", "ac")):
+            for f in range(2):
+                for n in range(lay.n_cols):
+                    for label, mvec in modes:
+                        cg = np.zeros(G)
+                        for r in range(lay.n_rows):
+                            cg[base(d, f, r, n) : base(d, f, r, n) + 3] = mvec[r]
+                        add(f"cal_{direction} column {label} {fov_name[f]} AF{n + 1}", cg=cg)
+        for d, direction in enumerate(("al", "ac")):
+            for k in range(3):
+                for r in range(lay.n_rows):
+                    cg = np.zeros(G)
+                    for f in range(2):
+                        for n in range(lay.n_cols):
+                            cg[base(d, f, r, n) + k] = 1.0
+                    add(f"cal_{direction} row-common degree {k} row index {r}", cg=cg)
+    K = len(names)
+    Cs = np.stack(rows_s) if K else np.zeros((0, S, ns))
+    Cg = np.stack(rows_g) if K else np.zeros((0, G))
+    return names, Cs, Cg
+
+
+def null_space(nm, threshold: float = NULL_THRESHOLD):
+    """Near-null directions of the unconstrained problem, in Jacobi-scaled coordinates.
+
+    Returns (relative eigenvalues of all global directions, null vectors (n_null, src, ns),
+    (n_null, G), the scalings ds, dg).  Every null direction has a global part (a pure
+    star-parameter change always changes that star's predictions), so it is a
+    null eigenvector g of the scaled Schur complement with star part s = -D^-1 B g.
+    ``nm``: the normal equations or their :func:`solver.reduce_stars` reduction."""
+    red = nm if isinstance(nm, Reduced) else reduce_stars(nm)  # the solver's Schur complement
+    ds, dg, Linv, W = (np.asarray(a) for a in (red.ds, red.dg, red.Linv, red.W))
+    Sc = np.asarray(red.Sc)
+    Sc = 0.5 * (Sc + Sc.T)
+    ev = sla.eigvalsh(Sc, driver="ev")  # all eigenvalues (cheap), eigenvectors only of the null ones
+    rel = ev / ev[-1]
+    k = int(np.sum(rel < threshold))
+    G = Sc.shape[0]
+    Ng = sla.eigh(Sc, subset_by_index=(0, k - 1))[1].T if k else np.zeros((0, G))
+    # star part s = -Dt^-1 Bt g = -Linv^T (Linv Bt) g
+    Ns = -np.einsum("sji,sjn->nsi", Linv, W @ Ng.T)
+    return rel, Ns, Ng, ds, dg
+
+
+def select_constraints(names, Cs, Cg, Ns, Ng, ds, dg, tol: float = 0.05):
+    """Greedily keep the candidates that fix a new null direction, until all are fixed.
+
+    A constraint fixes the gauge without touching what the data see iff the kept set,
+    restricted to the null space, is square and well conditioned; so candidates are taken
+    in order while at least a fraction ``tol`` of their null-space part is new (a
+    candidate that adds only a sliver would be satisfied by huge null moves and in
+    effect constrain what the data see).  Returns the kept indices."""
+    n_star = ds.size
+    CN = (Cs * ds[None]).reshape(Cs.shape[0], n_star) @ Ns.reshape(Ns.shape[0], n_star).T + (Cg * dg[None]) @ Ng.T
+    norms = np.sqrt(np.sum((Cs * ds[None]) ** 2, axis=(1, 2)) + np.sum((Cg * dg[None]) ** 2, axis=1))
+    CN = CN / np.maximum(norms, 1e-300)[:, None]
+    basis: list[np.ndarray] = []
+    kept = []
+    for i, row in enumerate(CN):
+        r = row.copy()
+        for q in basis:
+            r -= (q @ r) * q
+        nr = np.linalg.norm(r)
+        if nr > tol * max(np.linalg.norm(row), 1e-300):
+            basis.append(r / nr)
+            kept.append(i)
+        if len(kept) == Ng.shape[0]:
+            break
+    return kept
+
+
+class GaugeAnalysis:
+    """What :func:`analyse` found: the spectrum, the null count and the kept constraints."""
+
+    def __init__(self, spectrum, n_null, names, rejected):
+        self.spectrum, self.n_null, self.names, self.rejected = spectrum, n_null, names, rejected
+
+    def summary(self) -> str:
+        nxt = self.spectrum[self.n_null] if self.n_null < len(self.spectrum) else float("nan")
+        return (f"{self.n_null} null directions (relative eigenvalue < {NULL_THRESHOLD:g}; next {nxt:.2g}); "
+                f"{len(self.names)} constraints")
+
+
+def analyse(lay: Layout, card: dict, nm, pos_eta, pos_zeta):
+    """Find the null directions at a data-only linearisation and choose named constraints.
+
+    ``nm``: the likelihood's normal equations or their :func:`solver.reduce_stars` reduction."""
+    if card["gauge"]["mode"] != "constraints":
+        G = lay.n_global
+        return Constraints((), jnp.zeros((0, lay.n_src, lay.ns)), jnp.zeros((0, G))), None
+    names, Cs, Cg = candidate_rows(lay, pos_eta, pos_zeta)
+    rel, Ns, Ng, ds, dg = null_space(nm)
+    kept = select_constraints(names, Cs, Cg, Ns, Ng, ds, dg)
+    if len(kept) < Ng.shape[0]:
+        raise UnderdeterminedError(
+            f"{Ng.shape[0] - len(kept)} of {Ng.shape[0]} unseen directions are not gauge modes of "
+            "differential astrometry (no candidate constraint fixes them): some parameter block is not "
+            "determined by the data; fewer calibration unknowns or more stars are needed")
+    rejected = [names[i] for i in range(len(names)) if i not in set(kept)]
+    cons = Constraints(tuple(names[i] for i in kept), jnp.asarray(Cs[kept]), jnp.asarray(Cg[kept]))
+    return cons, GaugeAnalysis(rel, Ng.shape[0], cons.names, rejected)
+
+
+def drop(cons: Constraints, k: int) -> Constraints:
+    """The constraints without row ``k`` (for rank tests)."""
+    keep = np.array([i for i in range(len(cons.names)) if i != k], dtype=int)
+    return Constraints(tuple(cons.names[i] for i in keep), cons.Cs[keep], cons.Cg[keep])
+
+
+def relative_spectrum(nm) -> np.ndarray:
+    """Eigenvalues of the Jacobi-scaled Schur complement relative to the largest (ascending)."""
+    return null_space(nm)[0]

@@ -13,12 +13,16 @@ with the ratios (against the minimum).  Run by hand:
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import reference
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+import reference  # noqa: E402  (the independent scipy solver lives with the tests, as their oracle)
 
 from diffastro_bayes import cards, simulate
 from diffastro_bayes.infer import fit

@@ -4,11 +4,12 @@ Prints the JIT (first call) and steady-state times of the jitted forward model a
 the whole ``simulate`` (catalogue, ephemeris, noise, truth, DataTree), and the ratio
 against the default card measured in the same run.
 
-    python benchmarks/bench_simulate.py
+    python benchmarks/bench_simulate.py [--scale 10]
 """
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import jax
@@ -45,9 +46,12 @@ def time_forward(args, repeat=5):
     return first, min(ts)
 
 
-def main():
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scale", type=float, default=10.0, help="star-count multiple of the second case (default 10)")
+    a = ap.parse_args(argv)
     rows = []
-    for label, over in (("default", {}), ("10x stars", {"scenario": {"n_g13": 370.0}})):
+    for label, over in (("default", {}), (f"{a.scale:g}x stars", {"scenario": {"n_g13": 37.0 * a.scale}})):
         card = cards.card_from_dict({**over})
         args, n_obs = forward_inputs(card)
         first, steady = time_forward(args)

@@ -185,6 +185,7 @@ def test_unknown_preconditioner_is_a_card_error(toy):
 
 
 @pytest.mark.slow
+@pytest.mark.calibration
 def test_done_when_reduced_scenario(small_sim, small_card):
     """The issue's "done when" on the reduced full model (conftest.SMALL: ~150 stars,
     ~1400 parameters, calibration on), 4 chains x 1000 draws after 200 warm-up:
@@ -269,6 +270,7 @@ def test_parallel_chains_on_several_devices(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.calibration
 def test_sbc_reduced(tmp_path):
     """SBC on the small SBC scenario (full model with calibration, ~95 stars), 25
     simulations of whitened NUTS: every parameter's rank chi-square passes at the

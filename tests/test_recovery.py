@@ -23,6 +23,7 @@ from diffastro_bayes.plate import residuals
 
 
 @pytest.mark.slow
+@pytest.mark.calibration
 def test_default_card_z_scores_over_20_seeds():
     card = cards.load_card("default")
     assert card["priors"]["pm"]["scale"] >= 1000.0  # the premise of the criterion (module doc)

@@ -51,6 +51,7 @@ import xarray as xr
 from diffastro_bayes import __version__, cards, io, simulate, solver
 from diffastro_bayes.errors import SweepError
 from diffastro_bayes.infer import fit
+from diffastro_bayes.io.trees import KIND_ATTR
 from diffastro_bayes.physics import constants as C
 from diffastro_bayes.plate import PlateData, data_from, layout_from, unpack
 from diffastro_bayes.solver import gauge
@@ -79,8 +80,9 @@ def parse_seeds(text: str) -> list[int]:
         raise SweepError(f"--seeds expects START:STOP[:STEP] or a comma-separated list of integers, got {text!r}") from None
     if not seeds:
         raise SweepError(f"--seeds {text!r} selects no seed")
-    if any(s < 0 for s in seeds):
-        raise SweepError("seeds must be non-negative")
+    bad = [s for s in seeds if not 0 <= s < 2**32]
+    if bad:
+        raise SweepError(f"--seeds: seed {bad[0]} is outside 0..{2**32 - 1}")
     return seeds
 
 
@@ -405,7 +407,7 @@ def _sweep_tree(sim, card, lay, cons, members, seed_list, settings, out, base_se
     if any(settings):
         varies += "; prior settings: " + ", ".join(dict.fromkeys(k for s in settings for k in s))
     root = xr.Dataset(attrs={
-        "title": "diffastro_bayes sweep", "card": cards.dumps(card), "card_name": card["name"],
+        "title": "diffastro_bayes sweep", KIND_ATTR: "sweep", "card": cards.dumps(card), "card_name": card["name"],
         "base_seed": int(base_seed), "n_members": n, "n_iter": int(n_iter), "batch_size": int(batch_size),
         "varies": varies, "gauge_constraints": gauge_desc, "likelihood": card["model"]["likelihood"],
         "package_version": __version__,

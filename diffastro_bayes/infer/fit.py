@@ -17,6 +17,7 @@ import numpy as np
 import xarray as xr
 
 from diffastro_bayes import __version__, cards, errors, solver
+from diffastro_bayes.io.trees import KIND_ATTR
 from diffastro_bayes.physics import constants as C
 from diffastro_bayes.physics.geometry import to_tangent
 from diffastro_bayes.plate import (
@@ -400,7 +401,7 @@ def fit_tree(tree: xr.DataTree, res: MapResult, *, n_draws: int | None = None, s
     log_lik, log_prior = log_groups({k: np.asarray(v)[None] for k, v in draws.items()}, lay, res.prior, res.data,
                                     res.t_df, tree["observed_data"]["obs"].values)
     groups = {"/": xr.Dataset(attrs={**{k: v for k, v in tree.attrs.items()}, "card": cards.dumps(res.card),
-                                     "fit_method": "map", "package_version": __version__}),
+                                     "fit_method": "map", "package_version": __version__, KIND_ATTR: "map_fit"}),
               "posterior": post, "log_likelihood": log_lik, "log_prior": log_prior,
               "point_estimate": point, "laplace_sd": sd, "residuals": resid,
               "observed_data": tree["observed_data"].to_dataset(), "constant_data": tree["constant_data"].to_dataset()}

@@ -46,6 +46,7 @@ from numpyro.infer.util import potential_energy
 
 from diffastro_bayes import __version__, cards, errors, solver
 from diffastro_bayes.infer import fit, model
+from diffastro_bayes.io.trees import KIND_ATTR
 from diffastro_bayes.plate import Layout, residuals, unpack
 
 LOGLIK_DRAWS = model.LOGLIK_DRAWS
@@ -468,7 +469,7 @@ def _tree(sim_tree, res, card, post_p, extra, times, pre, chains, warmup, draws,
                         "zeta": xr.Variable("obs", np.asarray(rz), {"units": "rad", "long_name": "observed - posterior-mean fit"})},
                        coords={"obs": obs})
     groups = {"/": xr.Dataset(attrs={**dict(sim_tree.attrs), "card": cards.dumps(card), "fit_method": "nuts",
-                                     "package_version": __version__}),
+                                     "package_version": __version__, KIND_ATTR: "nuts_fit"}),
               "posterior": post, "sample_stats": stats, "log_likelihood": log_lik, "log_prior": log_prior,
               "point_estimate": fit.params_dataset(res.params, lay, coords, attrs={"what": "Gauss-Newton MAP"}),
               "laplace_sd": fit.params_dataset(res.sd(), lay, coords), "residuals": resid,

@@ -11,6 +11,7 @@ import xarray as xr
 from diffastro_bayes import cards, errors, solver
 from diffastro_bayes.errors import SBCError
 from diffastro_bayes.infer import fit, model
+from diffastro_bayes.io.trees import KIND_ATTR
 from diffastro_bayes.infer.nuts import (
     constraint_matrix,
     flat_params,
@@ -193,7 +194,8 @@ def run_sbc(card: dict, n_sims: int = 100, *, seed: int = 0, method: str = "nuts
                      coords={"chain": [0], "draw": np.arange(n), "parameter": labels}, attrs=attrs)
     uni = xr.Dataset({"chi2": ("parameter", chi2), "p_value": ("parameter", p),
                       "counts": (("parameter", "bin"), counts)}, coords={"parameter": labels}, attrs=attrs)
-    return xr.DataTree.from_dict({"/": xr.Dataset(attrs=attrs), "prior_sbc": sbc, "uniformity": uni})
+    return xr.DataTree.from_dict({"/": xr.Dataset(attrs={**attrs, KIND_ATTR: "sbc"}), "prior_sbc": sbc,
+                                  "uniformity": uni})
 
 
 def format_sbc(tree: xr.DataTree) -> str:

@@ -15,11 +15,17 @@ from .atomic import (  # noqa: F401
 )
 from .trees import (  # noqa: F401
     CONST_VARS,
+    FIT_KINDS,
+    KIND_ATTR,
+    KINDS,
     MAX_FIELD_ANGLE,
     MAX_FRAME_OFFSET,
     MAX_SIGMA,
+    MIN_SIGMA,
     OBS_VARS,
+    file_kind,
     read_tree,
+    require_kind,
     validate_observations,
     write_tree,
 )

@@ -23,8 +23,9 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from diffastro_bayes.errors import FileFormatError
+from diffastro_bayes.errors import FileFormatError, FileKindError
 from diffastro_bayes.io.atomic import check_output_path, one_line, write_bytes
+from diffastro_bayes.physics.constants import AS2RAD, CCD_AC_PIXELS, CCD_ROW_GAP_AS, N_CCD_ROWS, PIXEL_AC_RAD, UAS2RAD
 
 
 def write_tree(tree: xr.DataTree, path: str | os.PathLike) -> Path:
@@ -36,8 +37,12 @@ def write_tree(tree: xr.DataTree, path: str | os.PathLike) -> Path:
     return write_bytes(path, tree.to_netcdf(None, engine="h5netcdf", invalid_netcdf=False))
 
 
-def read_tree(path: str | os.PathLike) -> xr.DataTree:
-    """Open a DataTree file fully into memory (the file is closed afterwards)."""
+def read_tree(path: str | os.PathLike, kinds=None, command: str | None = None) -> xr.DataTree:
+    """Open a DataTree file fully into memory (the file is closed afterwards).
+
+    With ``kinds`` (names of :data:`KINDS`), a file of another kind is refused with
+    :class:`~diffastro_bayes.errors.FileKindError` (see :func:`require_kind`);
+    ``command`` names the command in that message."""
     path = Path(path)
     if not path.exists():
         raise FileFormatError(f"{path}: no such file")
@@ -49,9 +54,66 @@ def read_tree(path: str | os.PathLike) -> xr.DataTree:
         with h5py.File(path, "r"):  # first with h5py: a failed h5netcdf open leaves a half-made object behind
             pass
         with xr.open_datatree(path, engine="h5netcdf") as t:
-            return t.load()
+            tree = t.load()
     except Exception as err:  # noqa: BLE001 - a damaged file can fail in any layer (h5py, netCDF, xarray)
         raise FileFormatError(f"{path}: not a readable netCDF/DataTree file ({one_line(err)})") from None
+    if kinds is not None:
+        require_kind(tree, kinds, path, command)
+    return tree
+
+
+# --- file kinds ---------------------------------------------------------------------------
+
+KIND_ATTR = "diffastro_kind"
+"""Root attribute that records what a file is (a key of :data:`KINDS`)."""
+KINDS = {
+    "simulation": ("a simulation file", "a simulation (from 'diffastro simulate')"),
+    "map_fit": ("a MAP fit file", "a MAP fit (from 'diffastro solve')"),
+    "nuts_fit": ("a NUTS fit file", "a NUTS fit (from 'diffastro solve --method nuts')"),
+    "sweep": ("a sweep file", "a sweep file (from 'diffastro sweep')"),
+    "sbc": ("an SBC file", "an SBC file (from 'diffastro sbc')"),
+}
+"""Kind -> (what a file of that kind is called, what a command that needs it asks for)."""
+FIT_KINDS = ("map_fit", "nuts_fit")
+
+
+def file_kind(tree: xr.DataTree) -> str | None:
+    """The kind of a diffastro file: its ``diffastro_kind`` root attribute, or for files
+    written before that attribute existed, inferred from the groups (``posterior`` and
+    ``sample_stats``: NUTS fit; ``posterior``: MAP fit; ``members``: sweep; ``prior_sbc``:
+    SBC; ``observed_data`` with ``truth`` or ``constant_data``: simulation).  ``None``
+    when neither tells (the readers then report what is missing)."""
+    kind = tree.attrs.get(KIND_ATTR)
+    if kind is not None:
+        return str(kind)
+    groups = set(tree.children)
+    if "posterior" in groups:
+        return "nuts_fit" if "sample_stats" in groups else "map_fit"
+    if "members" in groups:
+        return "sweep"
+    if "prior_sbc" in groups:
+        return "sbc"
+    if "observed_data" in groups and groups & {"truth", "constant_data"}:
+        return "simulation"
+    return None
+
+
+def require_kind(tree: xr.DataTree, kinds, path, command: str | None = None) -> str | None:
+    """Refuse a file of another kind than ``kinds`` with a one-line
+    :class:`~diffastro_bayes.errors.FileKindError` ("fit.nc is a MAP fit file; 'diffastro
+    solve' needs a simulation (from 'diffastro simulate')").  A file whose kind cannot be
+    told passes (the command's own checks name what it lacks).  Returns the kind."""
+    kinds = (kinds,) if isinstance(kinds, str) else tuple(kinds)
+    kind = file_kind(tree)
+    if kind is None or kind in kinds:
+        return kind
+    what = KINDS[kind][0] if kind in KINDS else f"a file of unknown kind {kind!r} ({KIND_ATTR} attribute)"
+    if set(kinds) == set(FIT_KINDS):
+        need = "a fit file (from 'diffastro solve' or 'diffastro run')"
+    else:
+        need = " or ".join(KINDS[k][1] for k in kinds)
+    who = f"'diffastro {command}'" if command else "this"
+    raise FileKindError(f"{path} is {what}; {who} needs {need}")
 
 
 # --- observation files ------------------------------------------------------------------
@@ -83,6 +145,23 @@ def validate_observations(tree: xr.DataTree, name: str = "input") -> None:
     in the reference frame.  Whether the data determine every parameter block (enough
     observations per star, stars per frame and per CCD) depends on the model and is
     checked by :func:`diffastro_bayes.fit.check_determined` before solving.
+
+    Well-formed but implausible files are refused too (a refusal, not a warning, where
+    the fit would silently be wrong; every check passes for any file ``diffastro
+    simulate`` writes, outliers included):
+
+    * a sigma below :data:`MIN_SIGMA` (1e-3 uas: a thousand times below any astrometric
+      measurement; subnormal values such as 1e-310 overflow the weights 1/sigma^2) or
+      above :data:`MAX_SIGMA`;
+    * a (source, frame) pair observed more than once: a star crosses a CCD column once
+      per frame, and a repeated row would count the same measurement twice (every
+      Laplace sd shrinks by 1/sqrt(2)), so it is an error in the file, not more data;
+    * AC field angles outside their CCD row (``ccd_row_idx``, rows of
+      :data:`ROW_PITCH_RAD` centred at ``(r - 4)``
+      row pitches) for more than half the observations, the sign of ``eta`` and ``zeta``
+      swapped (a card's outliers are fewer than half by construction, so only a
+      majority is refused); field angles beyond :data:`MAX_FIELD_ANGLE` or times beyond
+      :data:`MAX_FRAME_OFFSET` of their frame (other units).
     """
     for group in ("observed_data", "constant_data"):
         if group not in tree.children:
@@ -110,6 +189,10 @@ def validate_observations(tree: xr.DataTree, name: str = "input") -> None:
         v = np.asarray(cd[var].values)
         if np.any(v <= 0):
             raise FileFormatError(f"{name}: constant_data/{var} has {int(np.sum(v <= 0))} non-positive sigmas")
+        if np.any(v < MIN_SIGMA):
+            raise FileFormatError(f"{name}: constant_data/{var} is below {MIN_SIGMA / UAS2RAD:g} uas for "
+                                  f"{int(np.sum(v < MIN_SIGMA))} observations (smallest {v.min():.3g} rad): "
+                                  "not a measurement sigma")
     sizes = {"source_idx": cd.sizes["source"], "frame_idx": cd.sizes["frame"], "fov_idx": cd.sizes["fov"],
              "ccd_row_idx": cd.sizes["ccd_row"], "ccd_col_idx": cd.sizes["ccd_col"]}
     for var, n in sizes.items():
@@ -131,6 +214,7 @@ def validate_observations(tree: xr.DataTree, name: str = "input") -> None:
     if np.any(counts > 1):
         raise FileFormatError(f"{name}: constant_data/source_id {int(uniq[counts > 1][0])} is duplicated "
                               f"({int(np.sum(counts > 1))} duplicated ids)")
+    _check_pairs(cd, frame, sid, name)
     if int(np.sum(frame == 0)) == 0:
         raise FileFormatError(f"{name}: no observation in the reference frame (frame 0)")
 
@@ -140,6 +224,14 @@ MAX_FIELD_ANGLE = 0.035
 astrometric field is 0.7 deg across); values beyond it are in other units or frames."""
 MAX_SIGMA = 1e-4
 """rad (~20 arcsec): the largest plausible measurement sigma (Table 1 gives ~0.1..4 mas)."""
+MIN_SIGMA = 1e-3 * UAS2RAD
+"""rad (1e-3 uas): the smallest plausible measurement sigma, a thousand times below the
+best astrometric measurement (Table 1: 71 uas at G = 10; Gaia's best ~10 uas)."""
+ROW_PITCH_RAD = CCD_AC_PIXELS * PIXEL_AC_RAD + CCD_ROW_GAP_AS * AS2RAD
+"""rad (356.6 arcsec): AC pitch of the CCD rows (as ``physics.instrument.ROW_PITCH_RAD``)."""
+ROW_MARGIN = 0.1
+"""Row pitches (~36 arcsec) by which an AC field angle may lie outside its CCD row's
+band (calibration, noise and the 9 arcsec gap are far smaller)."""
 MAX_FRAME_OFFSET = 0.01
 """d (~14 min): the largest |t - frame_t| (observations lie within seconds of the frame epoch)."""
 
@@ -161,6 +253,31 @@ def _check_plausible(od, cd, frame, name):
         if np.any(bad):
             raise FileFormatError(f"{name}: {what} reaches {v.max():.3g} {unit} for {int(bad.sum())} observations "
                                   f"(at most {limit:g} {unit} is plausible: wrong units?)")
+    rows = np.asarray(cd["ccd_row"].values)
+    if rows.dtype.kind not in "iu" or rows.min() < 1 or rows.max() > N_CCD_ROWS:
+        raise FileFormatError(f"{name}: constant_data coordinate ccd_row must hold CCD row numbers 1..{N_CCD_ROWS}, "
+                              f"has {rows.tolist()}")
+    row = rows[np.asarray(cd["ccd_row_idx"].values)]
+    off = np.abs(np.asarray(od["zeta"].values) - (row - 4.0) * ROW_PITCH_RAD)
+    outside = off > (0.5 + ROW_MARGIN) * ROW_PITCH_RAD
+    if 2 * int(outside.sum()) > outside.size:
+        raise FileFormatError(f"{name}: observed_data/zeta lies outside its CCD row (ccd_row_idx) for "
+                              f"{int(outside.sum())} of {outside.size} observations: are eta (AL) and zeta (AC) "
+                              "swapped?")
+
+
+def _check_pairs(cd, frame, sid, name):
+    """Each star is observed at most once per frame."""
+    src = np.asarray(cd["source_idx"].values).astype(np.int64)
+    key = src * (int(frame.max()) + 1) + frame
+    uniq, first, counts = np.unique(key, return_index=True, return_counts=True)
+    dup = counts > 1
+    if np.any(dup):
+        i = int(np.min(first[dup]))
+        frames = np.asarray(cd["frame"].values)
+        raise FileFormatError(f"{name}: {int(np.sum(counts[dup] - 1))} repeated (source, frame) observations, the "
+                              f"first of source_id {int(sid[src[i]])} in frame {frames[frame[i]]} (each star is "
+                              "observed once per frame; repeated rows would count a measurement twice)")
 
 
 def _check_var(ds, var, unit, name, group):

@@ -73,7 +73,7 @@ def as_fit_tree(fit) -> xr.DataTree:
         return fit
     from diffastro_bayes import io
 
-    return io.read_tree(fit)
+    return io.read_tree(fit, kinds=io.FIT_KINDS)
 
 
 def fit_label(tree: xr.DataTree, default: str = "fit") -> str:

@@ -49,7 +49,7 @@ def run_card(name: str, overrides: dict | None = None, seed: int = 0, *, progres
     rec = {"card": name, "model": card_kind(card), "gmag_max": card["scenario"]["gmag_max"], "seed": seed,
            "status": "ok", "message": "", "tree": None}
     if reuse and fit_path is not None and Path(fit_path).exists():
-        tree = io.read_tree(fit_path)
+        tree = io.read_tree(fit_path, kinds=("map_fit",), command="paper --reuse")
         if tree.attrs.get("card") != cards.dumps(card) or int(tree.attrs.get("seed", -1)) != seed:
             raise ReportError(f"{fit_path} was made with another card or seed than requested; remove it or "
                               "run without --reuse")

@@ -33,6 +33,7 @@ import xarray as xr
 from diffastro_bayes import __version__, cards
 from diffastro_bayes.errors import SimulationError
 from diffastro_bayes.io.catalogue import load_catalogue
+from diffastro_bayes.io.trees import KIND_ATTR
 from diffastro_bayes.physics import constants as C
 from diffastro_bayes.physics import ephemeris, instrument, relativity, scanning
 from diffastro_bayes.physics.catalogue import (
@@ -501,6 +502,7 @@ def _build_tree(card, seed, law, cat, out, frame, source, row_i, eta_obs, zeta_o
     )
     root = xr.Dataset(attrs={
         "title": "diffastro_bayes simulation",
+        KIND_ATTR: "simulation",
         "card": cards.dumps(card),
         "card_name": card["name"],
         "seed": int(seed),

@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+from diffastro_bayes.cli import options
+
 
 def cmd_forecast(args):
     from diffastro_bayes import cards, io, simulate
     from diffastro_bayes.analysis.forecast import forecast, format_forecast
     from diffastro_bayes.infer import fit
 
+    outputs = {"--csv": args.csv}
     if args.sim:
-        tree = io.read_tree(args.sim)
+        options.check_outputs(outputs, [args.sim, *options.card_inputs(args.card)])
+        # the geometry is all a forecast reads: a fit file (which copies its observations) will do
+        tree = io.read_tree(args.sim, kinds=("simulation", *io.FIT_KINDS), command="forecast --sim")
         io.validate_observations(tree, args.sim)
         if args.card is None:  # the observation file's own card, as 'diffastro solve' does
             card = fit.recorded_card(tree)
@@ -20,6 +25,7 @@ def cmd_forecast(args):
             card = cards.load_card(args.card, args.set)
     else:
         card = cards.load_card(args.card, args.set)
+        options.check_outputs(outputs, options.card_inputs(args.card, card))
         tree = simulate.simulate(card, seed=args.seed)
     fc = forecast(tree, card)
     print(format_forecast(fc))
@@ -38,7 +44,7 @@ def add_cli(sub):
     s.add_argument("card", nargs="?", default=None,
                    help="model card (default: the default card, or with --sim the card recorded in the file)")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a card entry (repeatable)")
-    s.add_argument("--seed", type=int, default=0, help="seed of the simulated geometry (star field)")
+    s.add_argument("--seed", type=options.seed, default=0, help="seed of the simulated geometry (star field)")
     s.add_argument("--sim", default=None, help="use this observation file's geometry instead of simulating")
     s.add_argument("--csv", default=None, help="also write the per-block table to this CSV file")
     s.set_defaults(func=cmd_forecast)

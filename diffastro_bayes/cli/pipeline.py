@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import time
-from pathlib import Path
+
+from diffastro_bayes.cli import options
 
 
 def _card(args, card_arg="card"):
@@ -16,6 +17,7 @@ def cmd_simulate(args):
     from diffastro_bayes import io, simulate
 
     card = _card(args)
+    options.check_outputs({"--out": args.out}, options.card_inputs(args.card, card))
     t0 = time.perf_counter()
     tree = simulate.simulate(card, seed=args.seed)
     io.write_tree(tree, args.out)
@@ -43,8 +45,9 @@ def cmd_solve(args):
     from diffastro_bayes.analysis import diagnostics
     from diffastro_bayes.infer import fit
 
-    io.check_not_input(args.out, args.input, args.card)
-    sim = io.read_tree(args.input)
+    _check_nuts_options(args)
+    options.check_outputs({"--out": args.out}, [args.input, *options.card_inputs(args.card)])
+    sim = io.read_tree(args.input, kinds=("simulation",), command="solve")
     card = cards.load_card(args.card, args.set) if args.card else _recorded(sim, args.set)
     opts = {k: v for k, v in (("chains", args.chains), ("warmup", args.warmup), ("draws", args.draws),
                               ("preconditioner", args.preconditioner)) if v is not None}
@@ -55,6 +58,19 @@ def cmd_solve(args):
     print(f"{args.method} fit of {args.input} in {time.perf_counter() - t0:.1f} s -> {args.out}; "
           f"normalised residual std AL {al:.3f}, AC {ac:.3f}")
     del fit
+
+
+NUTS_OPTIONS = ("chains", "warmup", "draws", "preconditioner")
+
+
+def _check_nuts_options(args):
+    """``--chains/--warmup/--draws/--preconditioner`` only with ``--method nuts``."""
+    from diffastro_bayes.errors import UsageError
+
+    given = [f"--{k}" for k in NUTS_OPTIONS if getattr(args, k, None) is not None]
+    if args.method != "nuts" and given:
+        raise UsageError(f"{', '.join(given)} appl{'ies' if len(given) == 1 else 'y'} to --method nuts only, not to "
+                         f"--method {args.method} (its Laplace draws are the card's solver.n_draws)")
 
 
 def _recorded(sim, overrides):
@@ -78,8 +94,9 @@ def cmd_run(args):
     from diffastro_bayes.analysis import diagnostics
 
     card = _card(args)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    names = ("sim.nc", "fit.nc", "stability.csv")
+    out = options.check_output_dir(args.out, options.card_inputs(args.card, card), names)
+    io.check_output_dir(out)
     t0 = time.perf_counter()
     sim = simulate.simulate(card, seed=args.seed)
     io.write_tree(sim, out / "sim.nc")
@@ -113,7 +130,7 @@ def add_cli(sub):
                        "Simulate 24 h of EPSL observations (AL/AC field angles) for a card and write a netCDF "
                        "DataTree with observed_data, constant_data and truth groups.")
     card_opts(s)
-    s.add_argument("--seed", type=int, default=0, help="random seed (catalogue, calibration, noise)")
+    s.add_argument("--seed", type=options.seed, default=0, help="random seed (catalogue, calibration, noise)")
     s.add_argument("--out", required=True, help="output file (.nc)")
     s.set_defaults(func=cmd_simulate)
 
@@ -124,12 +141,12 @@ def add_cli(sub):
     s.add_argument("--card", default=None, help="model card (default: the card recorded in the input)")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a card entry (repeatable)")
     s.add_argument("--method", choices=["map", "nuts"], default="map", help="MAP + Laplace (default) or NUTS")
-    s.add_argument("--chains", type=int, default=None, help="NUTS chains (default: card nuts.chains)")
-    s.add_argument("--warmup", type=int, default=None, help="NUTS warm-up steps (default: card)")
-    s.add_argument("--draws", type=int, default=None, help="NUTS draws per chain (default: card)")
+    s.add_argument("--chains", type=options.positive_int, default=None, help="NUTS chains (default: card nuts.chains)")
+    s.add_argument("--warmup", type=options.nonnegative_int, default=None, help="NUTS warm-up steps (default: card)")
+    s.add_argument("--draws", type=options.positive_int, default=None, help="NUTS draws per chain (default: card)")
     s.add_argument("--preconditioner", choices=["whitened", "dense_mass", "plain"], default=None,
                    help="NUTS geometry: Laplace-whitened (default), dense mass matrix, or plain NumPyro")
-    s.add_argument("--seed", type=int, default=0, help="seed for posterior draws")
+    s.add_argument("--seed", type=options.seed, default=0, help="seed for posterior draws")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.add_argument("--out", required=True, help="output fit file (.nc)")
     s.set_defaults(func=cmd_solve)
@@ -138,7 +155,7 @@ def add_cli(sub):
                        "Simulate a card, solve it by MAP and print the residual std per G bin against the "
                        "input sigma (AL and AC). Writes sim.nc, fit.nc and stability.csv into --out.")
     card_opts(s)
-    s.add_argument("--seed", type=int, default=0, help="random seed")
+    s.add_argument("--seed", type=options.seed, default=0, help="random seed")
     s.add_argument("--out", default="diffastro_run", help="output directory (default: diffastro_run)")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(func=cmd_run)

@@ -2,25 +2,57 @@
 
 from __future__ import annotations
 
+import fnmatch
 import time
 from pathlib import Path
 
+from diffastro_bayes.cli import options
+
 # --- command line ----------------------------------------------------------------------------------
+
+REPORT_FILES = ("stability.csv", "fig3_field.png", "fig4_effects.png", "fig5_std.png", "fig6_residuals.png",
+                "fig7_stability.png", "index.html")
+"""What ``diffastro report`` writes into --out (and ``fig6_residuals_<label>.png`` per extra fit)."""
+PAPER_FILES = REPORT_FILES + ("paper.md", "paper_findings.csv", "paper_runs.csv", "forecast_vs_fit.csv",
+                              "fig_forecast.png")
+"""What ``diffastro paper`` writes into --out (and ``fits/<card>.nc``)."""
+
+
+def _no_input_named(out: Path, inputs, pattern: str):
+    from diffastro_bayes.errors import OutputError
+
+    for inp in inputs:
+        p = Path(inp)
+        if p.resolve().parent == out.resolve() and fnmatch.fnmatch(p.name, pattern):
+            raise OutputError(f"--out {out}: the input {inp} has the name of an output ({pattern}); "
+                              "choose another output directory")
 
 
 def cmd_report(args):
+    from diffastro_bayes import io
     from diffastro_bayes.report import make_report, use_agg
 
+    out = options.check_output_dir(args.out, args.fits, REPORT_FILES)
+    _no_input_named(out, args.fits, "fig6_residuals_*.png")
+    trees = [io.read_tree(f, kinds=io.FIT_KINDS, command="report") for f in args.fits]
+    io.check_output_dir(out)
     use_agg()
-    written = make_report(args.fits, args.out, labels=args.label)
+    written = make_report(trees, out, labels=args.label)
     print(f"report of {len(args.fits)} fit(s) -> {args.out}: " + ", ".join(sorted(written)))
 
 
 def cmd_paper(args):
     import pandas as pd
 
+    from diffastro_bayes import io
     from diffastro_bayes.report import run_paper, use_agg
+    from diffastro_bayes.report.paper import PAPER_CARDS, QUICK_CARDS
 
+    names = list(args.cards or (QUICK_CARDS if args.quick else PAPER_CARDS))
+    card_files = [p for n in names for p in options.card_inputs(n)]
+    out = options.check_output_dir(args.out, card_files, PAPER_FILES + tuple(f"fits/{n}.nc" for n in names))
+    _no_input_named(out, card_files, "fig6_residuals_*.png")
+    io.check_output_dir(out)
     use_agg()
     t0 = time.perf_counter()
     records = run_paper(args.out, quick=args.quick, seed=args.seed, cards_list=args.cards, overrides=args.set,
@@ -52,7 +84,7 @@ def add_cli(sub):
     s.add_argument("--quick", action="store_true",
                    help="reduced sizes: G < 13 and 14 only, 4 transits, 100 Laplace draws (for tests)")
     s.add_argument("--cards", nargs="+", default=None, help="run only these cards (default: all of the study)")
-    s.add_argument("--seed", type=int, default=PAPER_SEED,
+    s.add_argument("--seed", type=options.seed, default=PAPER_SEED,
                    help=f"random seed, the same for every card (default {PAPER_SEED}: a field with 38 stars at G < 13, "
                         "like the paper's 37)")
     s.add_argument("--reuse", action="store_true", help="read existing fits/<card>.nc instead of refitting")

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import time
 
+from diffastro_bayes.cli import options
+
 
 def cmd_sbc(args):
     from pathlib import Path
@@ -13,8 +15,9 @@ def cmd_sbc(args):
     from diffastro_bayes.report.sbc import plot_sbc
 
     card = cards.load_card(args.card, args.set) if args.card else sbc_card(args.set)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = options.check_output_dir(Path(args.out), options.card_inputs(args.card, card),
+                                   ("sbc.nc", "sbc_ecdf_pit.png"))
+    io.check_output_dir(out)
     t0 = time.perf_counter()
     tree = run_sbc(card, args.n_sims, seed=args.seed, method=args.method, warmup=args.warmup, n_ranks=args.n_ranks,
                    progress=not args.quiet)
@@ -34,11 +37,11 @@ def add_cli(sub):
                        "(scan.n_transits = 4, scan.n_columns = 4, scenario.gmag_max = 14).")
     s.add_argument("card", nargs="?", default=None, help="model card (default: the small SBC scenario)")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a card entry (repeatable)")
-    s.add_argument("--n-sims", type=int, default=100, help="simulated data sets (default 100)")
+    s.add_argument("--n-sims", type=options.positive_int, default=100, help="simulated data sets (default 100)")
     s.add_argument("--method", choices=["nuts", "laplace"], default="nuts", help="posterior draws (default nuts)")
-    s.add_argument("--warmup", type=int, default=100, help="NUTS warm-up per simulation (default 100)")
-    s.add_argument("--n-ranks", type=int, default=99, help="posterior draws per rank (default 99)")
-    s.add_argument("--seed", type=int, default=0, help="seed (geometry, truths, noise)")
+    s.add_argument("--warmup", type=options.nonnegative_int, default=100, help="NUTS warm-up per simulation (default 100)")
+    s.add_argument("--n-ranks", type=options.positive_int, default=99, help="posterior draws per rank (default 99)")
+    s.add_argument("--seed", type=options.seed, default=0, help="seed (geometry, truths, noise)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.add_argument("--out", default="diffastro_sbc", help="output directory (sbc.nc, sbc_ecdf_pit.png)")
     s.set_defaults(func=cmd_sbc)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from diffastro_bayes.cli import options
+
 # --- command line ------------------------------------------------------------------------------------
 
 
@@ -24,6 +26,16 @@ def _parse_sweep(items):
     return grid
 
 
+def _csv_outputs(args) -> dict:
+    """--csv and, with --sweep, the ``<stem>_sweep_*.csv`` files derived from it."""
+    outs = {"--csv": args.csv}
+    if args.csv and args.sweep is not None:
+        stem = args.csv[:-4] if args.csv.endswith(".csv") else args.csv
+        outs["--csv (shifts)"] = f"{stem}_sweep_shifts.csv"
+        outs["--csv (stability)"] = f"{stem}_sweep_stability.csv"
+    return outs
+
+
 def cmd_sensitivity(args):
     from diffastro_bayes import io
     from diffastro_bayes.analysis.sensitivity import (
@@ -33,7 +45,8 @@ def cmd_sensitivity(args):
         with_log_groups,
     )
 
-    tree = io.read_tree(args.fit)
+    options.check_outputs(_csv_outputs(args), [args.fit])
+    tree = io.read_tree(args.fit, kinds=io.FIT_KINDS, command="sensitivity")
     if not ("log_prior" in tree.children and "log_likelihood" in tree.children):
         print("note: the file has no log_prior/log_likelihood groups; computing them from its posterior draws")
         tree = with_log_groups(tree)
@@ -64,9 +77,9 @@ def cmd_sensitivity(args):
         if args.csv:
             from diffastro_bayes.io import write_csv
 
-            stem = args.csv[:-4] if args.csv.endswith(".csv") else args.csv
-            write_csv(f"{stem}_sweep_shifts.csv", res.shifts)
-            write_csv(f"{stem}_sweep_stability.csv", res.stability)
+            outs = _csv_outputs(args)
+            write_csv(outs["--csv (shifts)"], res.shifts)
+            write_csv(outs["--csv (stability)"], res.stability)
 
 
 def add_cli(sub):
@@ -79,7 +92,7 @@ def add_cli(sub):
                                    "reference positions and the stability table.")
     s.add_argument("fit", help="fit file from 'diffastro solve' or 'diffastro run'")
     s.add_argument("--threshold", type=float, default=THRESHOLD, help=f"sensitivity threshold (default {THRESHOLD})")
-    s.add_argument("--noise-shuffles", type=int, default=N_NOISE,
+    s.add_argument("--noise-shuffles", type=options.int_at_least(2), default=N_NOISE,
                    help=f"shuffles of the log groups that measure psense's noise floor (default {N_NOISE}, >= 2)")
     s.add_argument("--sweep", nargs="*", default=None, metavar="KEY=v1,v2",
                    help="refit over card values; no argument: the default grid (cal, pm and plate_linear prior scales "

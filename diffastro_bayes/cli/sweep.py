@@ -5,6 +5,8 @@ from __future__ import annotations
 import copy
 import time
 
+from diffastro_bayes.cli import options
+
 # --- command line ---------------------------------------------------------------------------------
 
 
@@ -19,9 +21,11 @@ def cmd_sweep(args):
     from diffastro_bayes.errors import SweepError
     from diffastro_bayes.infer import fit
 
+    if args.workers is not None and args.workers < 1:
+        raise SweepError("--workers must be at least 1")
     if args.input:
-        io.check_not_input(args.out, args.input)
-        sim = io.read_tree(args.input)
+        options.check_outputs({"--out": args.out}, [args.input, *options.card_inputs(args.card)])
+        sim = io.read_tree(args.input, kinds=("simulation",), command="sweep --input")
         card = cards.load_card(args.card, args.set) if args.card else fit.recorded_card(sim)
         if args.set and not args.card:
             base = copy.deepcopy(card)
@@ -30,10 +34,9 @@ def cmd_sweep(args):
     else:
         sim = None
         card = cards.load_card(args.card, args.set)
+        options.check_outputs({"--out": args.out}, options.card_inputs(args.card, card))
     seeds = parse_seeds(args.seeds) if args.seeds else None
     grid = dict(parse_prior_option(p) for p in args.prior) if args.prior else None
-    if args.workers is not None and args.workers < 1:
-        raise SweepError("--workers must be at least 1")
     t0 = time.perf_counter()
     if args.dask or args.scheduler:
         with dask_client(args.scheduler, args.workers, args.processes) as client:
@@ -70,11 +73,11 @@ def add_cli(subparsers):
                    help="noise seeds, e.g. 0:20 (default: the base observations only)")
     s.add_argument("--prior", action="append", metavar="priors.BLOCK.FIELD=V1,V2,...",
                    help="prior values to sweep (repeatable: outer product), e.g. priors.pm.scale=10,47,100")
-    s.add_argument("--base-seed", type=int, default=0, help="seed of the base simulation (default 0)")
+    s.add_argument("--base-seed", type=options.seed, default=0, help="seed of the base simulation (default 0)")
     s.add_argument("--input", default=None, help="base observation file instead of simulating the card")
-    s.add_argument("--n-iter", type=int, default=None, help="Gauss-Newton steps per member (default: 8, or "
+    s.add_argument("--n-iter", type=options.positive_int, default=None, help="Gauss-Newton steps per member (default: 8, or "
                    "solver.max_iter for Student-t/Laplace terms)")
-    s.add_argument("--batch-size", type=int, default=None, help="members per vmapped batch / Dask task")
+    s.add_argument("--batch-size", type=options.positive_int, default=None, help="members per vmapped batch / Dask task")
     s.add_argument("--dask", action="store_true", help="run the batches on a Dask LocalCluster")
     s.add_argument("--scheduler", default=None, metavar="ADDRESS", help="Dask scheduler address (implies --dask)")
     s.add_argument("--workers", type=int, default=None, help="LocalCluster workers (default: CPUs, at most 4)")

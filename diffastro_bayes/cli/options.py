@@ -1,0 +1,105 @@
+"""Option types and the checks every command makes before any work.
+
+The ``type=`` functions refuse impossible values at parse time (argparse prints the
+usage line and ``diffastro CMD: error: argument --seed: ...``, exit status 2).  The
+check functions run at the top of every ``cmd_*`` function, before a big input is
+read or anything is simulated or solved: every output path must be writable and none
+may be one of the command's inputs (the card file, the catalogue it names, the input
+files), compared by resolved path and inode (:mod:`diffastro_bayes.io.atomic`).
+
+This module imports nothing of the package at import time (``diffastro --help`` loads
+no layer below ``cli``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+SEED_MAX = 2**32 - 1
+"""The largest seed: seeds feed 32-bit generator keys (JAX PRNG keys, numpy seed
+sequences mixed into uint32 words); a larger one overflows after the simulation."""
+
+
+def seed(text: str) -> int:
+    """``--seed``/``--base-seed``: an integer in 0..2**32-1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a seed must be an integer in 0..{SEED_MAX}, got {text!r}") from None
+    if not 0 <= value <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"a seed must be an integer in 0..{SEED_MAX}, got {value}")
+    return value
+
+
+def int_at_least(low: int, what: str = "an integer"):
+    """An argparse type: an integer >= ``low``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what} >= {low}, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"expected {what} >= {low}, got {value}")
+        return value
+
+    parse.__name__ = f"int_at_least_{low}"
+    return parse
+
+
+positive_int = int_at_least(1)
+nonnegative_int = int_at_least(0)
+
+
+def card_inputs(card_arg, card: dict | None = None) -> list[Path]:
+    """The files a card brings in: the card file itself (not a shipped card's name) and
+    the catalogue named by its ``scenario.catalogue``."""
+    paths = []
+    if card_arg is not None:
+        from diffastro_bayes import cards
+
+        try:
+            paths.append(cards.resolve_card_path(card_arg))
+        except Exception:  # noqa: BLE001 - loading the card reports it
+            pass
+    if card is not None and card.get("scenario", {}).get("catalogue"):
+        paths.append(Path(card["scenario"]["catalogue"]))
+    return paths
+
+
+def check_outputs(outputs: dict, inputs=()) -> None:
+    """Every output file (``{option: path}``) writable, distinct and none an input."""
+    from diffastro_bayes import io
+
+    io.check_outputs(outputs, [p for p in inputs if p is not None])
+
+
+def check_output_dir(path, inputs=(), names=()) -> Path:
+    """An output directory, checked without creating it: not a file, its parent exists
+    and is writable, it is not an input, and none of the files ``names`` it will hold
+    is an input.  ``io.check_output_dir`` creates it once the inputs have been read."""
+    from diffastro_bayes.errors import OutputError
+
+    path = Path(path)
+    inputs = [Path(p) for p in inputs if p is not None]
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"--out {path} exists and is not a directory")
+    for inp in inputs:
+        if path.exists() and inp.exists() and os.path.samefile(path, inp) or path.resolve() == inp.resolve():
+            raise OutputError(f"--out {path} is the input {inp}")
+    if path.exists():
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise OutputError(f"output directory {path} is not writable")
+    else:
+        parent = path.parent
+        if not parent.is_dir():
+            raise OutputError(f"cannot create the output directory {path}: {parent} does not exist")
+        if not os.access(parent, os.W_OK | os.X_OK):
+            raise OutputError(f"cannot create the output directory {path}: {parent} is not writable")
+    from diffastro_bayes import io
+
+    for name in names:
+        io.check_not_input(path / name, *inputs, what=f"--out {path}: {name}")
+    return path

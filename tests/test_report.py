@@ -90,10 +90,10 @@ def test_model_kind_follows_the_card():
 def test_cli_report_user_error(small_sim, tmp_path, capsys):
     sim_path = io.write_tree(small_sim, tmp_path / "sim.nc")
     capsys.readouterr()
-    # a simulation file has no residuals: a one-line user error, not a traceback
+    # a simulation file is not a fit: a one-line user error, not a traceback
     assert cli.main(["report", str(sim_path), "--out", str(tmp_path / "rep2")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "residuals" in err[0]
+    assert len(err) == 1 and "is a simulation file; 'diffastro report' needs a fit file" in err[0]
 
 
 def test_paper_records_an_under_determined_card(tmp_path):

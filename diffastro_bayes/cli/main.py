@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
 import warnings
 
 COMMANDS = {
@@ -72,6 +74,12 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     from diffastro_bayes import errors
 
+    def on_sigterm(signum, frame):  # SIGTERM ends a command like Ctrl-C: outputs cleaned up, status 143
+        raise errors.Interrupted(signum)
+
+    old_term = None
+    if threading.current_thread() is threading.main_thread():
+        old_term = signal.signal(signal.SIGTERM, on_sigterm)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("default")
@@ -83,6 +91,9 @@ def main(argv=None) -> int:
         signum = getattr(err, "signum", 2)
         print("diffastro: interrupted" + (" (SIGTERM)" if signum == 15 else ""), file=sys.stderr)
         return 128 + signum
+    finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
     return 0
 
 

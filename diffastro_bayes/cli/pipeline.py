@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 
 def _card(args, card_arg="card"):
@@ -78,8 +77,7 @@ def cmd_run(args):
     from diffastro_bayes.analysis import diagnostics
 
     card = _card(args)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = io.check_output_dir(args.out)
     t0 = time.perf_counter()
     sim = simulate.simulate(card, seed=args.seed)
     io.write_tree(sim, out / "sim.nc")
@@ -88,8 +86,7 @@ def cmd_run(args):
     io.write_tree(tree, out / "fit.nc")
     t2 = time.perf_counter()
     table = diagnostics.stability_table(tree)
-    with io.atomic_output(out / "stability.csv") as tmp:
-        table.to_csv(tmp, index=False)
+    io.write_csv(out / "stability.csv", table)
     al, ac = diagnostics.normalized_residual_std(tree)
     n_src = sim["constant_data"].sizes["source"]
     print(f"card '{card['name']}', seed {args.seed}: {n_src} stars, {sim['observed_data'].sizes['obs']} "

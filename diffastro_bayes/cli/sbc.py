@@ -6,15 +6,12 @@ import time
 
 
 def cmd_sbc(args):
-    from pathlib import Path
-
     from diffastro_bayes import cards, io
     from diffastro_bayes.infer.sbc import format_sbc, run_sbc, sbc_card
     from diffastro_bayes.report.sbc import plot_sbc
 
     card = cards.load_card(args.card, args.set) if args.card else sbc_card(args.set)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = io.check_output_dir(args.out)
     t0 = time.perf_counter()
     tree = run_sbc(card, args.n_sims, seed=args.seed, method=args.method, warmup=args.warmup, n_ranks=args.n_ranks,
                    progress=not args.quiet)

@@ -9,8 +9,10 @@ from .atomic import (  # noqa: F401
     check_output_path,
     check_outputs,
     one_line,
+    serialise,
     write_bytes,
     write_csv,
+    write_figure,
     write_text,
 )
 from .trees import (  # noqa: F401

@@ -109,18 +109,31 @@ def check_output_dir(path: str | os.PathLike, inputs=()) -> Path:
 
 
 class _Signals:
-    """SIGINT/SIGTERM during a write: remember the signal and raise :class:`Interrupted`.
+    """SIGINT/SIGTERM during a write: remember the signal and end the write as interrupted.
 
+    ``mode`` says what a signal does: ``"raise"`` raises :class:`Interrupted` at once;
+    ``"defer"`` only records it while a library serialises (raising inside h5py or
+    matplotlib can leave their C state half-made), a second signal then raises;
+    ``"hold"`` only records it (while the temporary file is created or removed).
     The flag survives a library that catches the exception (h5py and pandas call back
     into Python from C), so the writer can still refuse to publish the file."""
 
-    def __init__(self):
+    def __init__(self, mode: str = "raise"):
         self.received = None
+        self.mode = mode
         self._old = {}
 
     def _handler(self, signum, frame):
-        self.received = signum
-        raise Interrupted(signum)
+        first = self.received is None
+        if first:
+            self.received = signum
+        if self.mode == "raise" or (self.mode == "defer" and not first):
+            raise Interrupted(signum)
+
+    def check(self):
+        """Raise :class:`Interrupted` if a signal was received (and recorded only)."""
+        if self.received is not None:
+            raise Interrupted(self.received)
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():
@@ -131,7 +144,22 @@ class _Signals:
     def __exit__(self, *exc):
         for sig, old in self._old.items():
             signal.signal(sig, old)
+        self._old.clear()
         return False
+
+
+def _fsync_dir(path: Path) -> None:
+    """Make a rename durable (best effort: not every file system can open a directory)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 @contextlib.contextmanager
@@ -139,56 +167,113 @@ def atomic_output(path: str | os.PathLike, mode: int | None = None):
     """Yield a temporary path next to ``path``; on a clean exit it replaces ``path``.
 
     On any error or interrupt the temporary file is removed and ``path`` is left as it
-    was.  Write errors become :class:`~diffastro_bayes.errors.OutputError`.  ``mode``
-    defaults to 0o666 less the umask (what ``open`` would give)."""
+    was.  Write errors (``OSError``: full disk, permissions) become
+    :class:`~diffastro_bayes.errors.OutputError`; SIGINT/SIGTERM become
+    :class:`~diffastro_bayes.errors.Interrupted`, also where the writer (a library)
+    swallowed the ``KeyboardInterrupt`` or turned it into another exception.  Signals
+    are handled from before the temporary file exists until it is gone or renamed.
+    ``mode`` defaults to 0o666 less the umask (what ``open`` would give)."""
     path = check_output_path(path)
     if mode is None:
         umask = os.umask(0)
         os.umask(umask)
         mode = 0o666 & ~umask
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as err:
-        raise OutputError(f"cannot write {path}: {one_line(err)}") from None
-    os.close(fd)
-    tmp = Path(tmp)
-    sigs = _Signals()
-    try:
-        with sigs:
+    with _Signals(mode="hold") as sigs:
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        except OSError as err:
+            raise OutputError(f"cannot write {path}: {one_line(err)}") from None
+        tmp = Path(tmp)
+        try:
+            os.close(fd)
+            sigs.mode = "raise"
+            sigs.check()
             yield tmp
-            if sigs.received is not None:  # a library swallowed the interrupt
-                raise Interrupted(sigs.received)
+            sigs.mode = "hold"
+            sigs.check()  # a library swallowed the interrupt: do not publish
             os.chmod(tmp, mode)
             os.replace(tmp, path)
-    except OSError as err:
-        tmp.unlink(missing_ok=True)
-        raise OutputError(f"cannot write {path}: {one_line(err)} (nothing written; any existing "
-                          "file is unchanged)") from None
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+        except BaseException as err:
+            sigs.mode = "hold"  # no second interrupt while the temporary file is removed
+            with contextlib.suppress(OSError):
+                tmp.unlink(missing_ok=True)
+            if sigs.received is not None and not isinstance(err, Interrupted):
+                raise Interrupted(sigs.received) from None
+            if isinstance(err, OSError):
+                raise OutputError(f"cannot write {path}: {one_line(err)} (nothing written; any existing "
+                                  "file is unchanged)") from None
+            raise
+        _fsync_dir(path.parent)
+    sigs.check()  # a signal during the rename: the file is complete, the command still stops
+
+
+def serialise(make):
+    """Call ``make()`` (a library serialising an output in memory) with SIGINT/SIGTERM
+    deferred until it returns, then raise :class:`Interrupted` if one came (a second
+    signal interrupts at once)."""
+    with _Signals(mode="defer") as sigs:
+        try:
+            out = make()
+        except BaseException:
+            if sigs.received is not None:
+                raise Interrupted(sigs.received) from None
+            raise
+    sigs.check()
+    return out
 
 
 def write_bytes(path: str | os.PathLike, data) -> Path:
-    """Write bytes (or a memoryview) atomically."""
-    with atomic_output(path) as tmp:
-        fd = os.open(tmp, os.O_WRONLY | os.O_TRUNC)
-        try:
-            view = memoryview(data).cast("B")
-            while view:
-                n = os.write(fd, view[: 1 << 24])
-                view = view[n:]
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    return Path(path)
+    """Write bytes (or a memoryview, or a function returning them: see :func:`serialise`)
+    atomically, with plain ``os.write`` calls."""
+    path = check_output_path(path)
+    owned = callable(data)
+    if owned:
+        data = serialise(data)
+    try:
+        with atomic_output(path) as tmp:
+            _write_all(tmp, data)
+    finally:
+        if owned and isinstance(data, memoryview):
+            data.release()  # xarray returns a view of its BytesIO: release it before the BytesIO goes
+    return path
 
 
-def write_text(path: str | os.PathLike, text: str) -> Path:
-    """Write a text file (UTF-8) atomically."""
-    return write_bytes(path, text.encode("utf-8"))
+def _write_all(tmp: Path, data) -> None:
+    """``data`` into ``tmp`` by plain ``os.write`` calls.  Every memoryview is released on
+    the way out, also on an error: a view still held by a traceback when the interpreter
+    exits can outlive the BytesIO it exports (a crash, rc 139, after the error line)."""
+    fd = os.open(tmp, os.O_WRONLY | os.O_TRUNC)
+    try:
+        with memoryview(data) as mv, mv.cast("B") as view:
+            off = 0
+            while off < len(view):
+                with view[off: off + (1 << 24)] as chunk:
+                    off += os.write(fd, chunk)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_text(path: str | os.PathLike, text) -> Path:
+    """Write a text file (UTF-8; ``text`` may be a function returning it) atomically."""
+    return write_bytes(path, lambda: (text() if callable(text) else text).encode("utf-8"))
 
 
 def write_csv(path: str | os.PathLike, df) -> Path:
     """Write a pandas DataFrame as CSV (no index) atomically."""
-    return write_text(path, df.to_csv(index=False))
+    return write_text(path, lambda: df.to_csv(index=False))
+
+
+def write_figure(path: str | os.PathLike, fig, **savefig_kw) -> Path:
+    """Render a matplotlib figure (or anything with ``savefig(file, format=...)``) in
+    memory and write it atomically; the format is the path's suffix (default png)."""
+    import io as _io
+
+    fmt = Path(path).suffix.lstrip(".").lower() or "png"
+
+    def render():
+        buf = _io.BytesIO()
+        fig.savefig(buf, format=fmt, **savefig_kw)
+        return buf.getbuffer()
+
+    return write_bytes(path, render)

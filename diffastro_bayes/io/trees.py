@@ -31,9 +31,10 @@ def write_tree(tree: xr.DataTree, path: str | os.PathLike) -> Path:
     """Write ``tree`` to netCDF atomically: a temporary file in the target directory,
     then ``os.replace``.  An existing file is only ever replaced by a complete new one."""
     # serialised in memory, then written by plain os.write (see io.atomic): a full disk is
-    # an OSError from Python, not a failure inside HDF5
+    # an OSError from Python, not a failure inside HDF5; SIGINT/SIGTERM during the
+    # serialisation are deferred until h5py returns (io.atomic.serialise)
     check_output_path(path)
-    return write_bytes(path, tree.to_netcdf(None, engine="h5netcdf", invalid_netcdf=False))
+    return write_bytes(path, lambda: tree.to_netcdf(None, engine="h5netcdf", invalid_netcdf=False))
 
 
 def read_tree(path: str | os.PathLike) -> xr.DataTree:

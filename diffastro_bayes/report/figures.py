@@ -40,7 +40,7 @@ import xarray as xr
 
 from diffastro_bayes.analysis import diagnostics
 from diffastro_bayes.errors import ReportError
-from diffastro_bayes.io.atomic import atomic_output
+from diffastro_bayes.io.atomic import write_figure
 from diffastro_bayes.physics import constants as C
 from diffastro_bayes.physics import instrument
 
@@ -58,9 +58,7 @@ def use_agg():
 def save_figure(fig, path, dpi: int = 110) -> Path:
     """Save a matplotlib figure as PNG atomically (:mod:`diffastro_bayes.io.atomic`) and close it."""
     try:
-        with atomic_output(path) as tmp:
-            fig.savefig(tmp, format="png", dpi=dpi)
-        return Path(path)
+        return write_figure(path, fig, dpi=dpi)
     finally:
         plt.close(fig)
 

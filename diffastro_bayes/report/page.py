@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import html
-from pathlib import Path
 
 import pandas as pd
 
 from diffastro_bayes.analysis import diagnostics
 from diffastro_bayes.errors import ReportError
-from diffastro_bayes.io.atomic import write_csv, write_text
+from diffastro_bayes.io.atomic import check_output_dir, write_csv, write_text
 from diffastro_bayes.report.figures import (
     KIND_STYLE,
     as_fit_tree,
@@ -69,8 +68,7 @@ def make_report(fits, out_dir, labels=None, *, field_fit=None, effects_fit=None,
     -------
     dict of name -> Path of every file written.
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output_dir(out_dir)
     trees = [as_fit_tree(f) for f in fits]
     if not trees:
         raise ReportError("no fit files given")

@@ -12,7 +12,7 @@ import xarray as xr
 from diffastro_bayes import errors
 from diffastro_bayes.analysis import diagnostics
 from diffastro_bayes.errors import ReportError
-from diffastro_bayes.io.atomic import write_csv, write_text
+from diffastro_bayes.io.atomic import check_output_dir, write_csv, write_text
 from diffastro_bayes.report.figures import card_kind, save_figure
 from diffastro_bayes.report.page import make_report, stability_all
 
@@ -224,13 +224,12 @@ def run_paper(out_dir, *, quick: bool = False, seed: int = PAPER_SEED, cards_lis
     ``write_fits`` is false, ``fits/<card>.nc``.  Returns the records."""
     from diffastro_bayes import cards
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output_dir(out_dir)
     names = list(cards_list or (QUICK_CARDS if quick else PAPER_CARDS))
     base = QUICK_OVERRIDES if quick else PAPER_OVERRIDES
     ov = _deep_merge(base, cards.parse_set(overrides) if overrides else {})
     if write_fits:
-        (out / "fits").mkdir(exist_ok=True)
+        check_output_dir(out / "fits")
     records = {}
     for name in names:
         t0 = time.perf_counter()

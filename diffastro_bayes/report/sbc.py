@@ -7,10 +7,12 @@ import warnings
 import numpy as np
 import xarray as xr
 
+from diffastro_bayes.io.atomic import write_figure
+
 
 def plot_sbc(tree: xr.DataTree, path) -> str:
-    """ECDF-PIT plot of the SBC ranks (arviz_plots, falling back to matplotlib); returns
-    what drew it."""
+    """ECDF-PIT plot of the SBC ranks (arviz_plots, falling back to matplotlib), written
+    atomically (:func:`diffastro_bayes.io.atomic.write_figure`); returns what drew it."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -22,11 +24,16 @@ def plot_sbc(tree: xr.DataTree, path) -> str:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             pc = azp.plot_ecdf_pit(tree, group="prior_sbc", var_names=["pit"], backend="matplotlib")
-        pc.savefig(path) if hasattr(pc, "savefig") else pc.viz["chart"].item().savefig(path)
-        plt.close("all")
-        return "arviz_plots.plot_ecdf_pit"
+        fig = pc if hasattr(pc, "savefig") else pc.viz["chart"].item()
     except Exception as err:  # noqa: BLE001 - any plotting failure falls back to matplotlib
+        fig = None
         warnings.warn(f"arviz_plots ECDF-PIT plot failed ({err}); using matplotlib", RuntimeWarning, stacklevel=2)
+    if fig is not None and hasattr(fig, "savefig"):
+        try:
+            write_figure(path, fig)
+            return "arviz_plots.plot_ecdf_pit"
+        finally:
+            plt.close("all")
     pit = tree["prior_sbc"]["pit"].values[0]
     n = pit.shape[0]
     x = np.linspace(0, 1, 201)
@@ -36,8 +43,10 @@ def plot_sbc(tree: xr.DataTree, path) -> str:
     band = 1.36 / np.sqrt(n)  # 95 % Kolmogorov-Smirnov band for one ECDF
     ax.fill_between(x, -band, band, color="0.85", zorder=0)
     ax.set(xlabel="PIT", ylabel="ECDF - uniform", title="SBC ECDF difference")
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    try:
+        write_figure(path, fig, dpi=120)
+    finally:
+        plt.close(fig)
     return "matplotlib"
 
 

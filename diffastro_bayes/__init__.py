@@ -7,7 +7,7 @@ float32 (~1e-7) cannot give.  Where JAX is not imported yet this is done through
 command line's ``--help`` need not load JAX); where it is, through ``jax.config``.
 
 Layers, bottom to top (each imports only from those below it; ``tests/test_layout.py``
-checks it): ``errors``; ``physics``; ``io``; ``cards``; ``simulate``; ``plate``;
+checks it): ``errors``; ``physics``; ``io``; ``memory``; ``cards``; ``simulate``; ``plate``;
 ``solver``; ``infer`` (the only numpyro importer); ``analysis``; ``report`` (the only
 matplotlib importer); ``cli``.  See ``docs/design.md``.
 """

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 PKG = Path(__file__).resolve().parent.parent / "diffastro_bayes"
-LAYERS = ["errors", "physics", "io", "cards", "simulate", "plate", "solver", "infer", "analysis", "report", "cli"]
+LAYERS = ["errors", "physics", "io", "memory", "cards", "simulate", "plate", "solver", "infer", "analysis", "report", "cli"]
 ONLY_IN = {"numpyro": "infer", "matplotlib": "report", "arviz_plots": "report"}
 
 

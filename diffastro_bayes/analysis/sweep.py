@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 import xarray as xr
 
-from diffastro_bayes import __version__, cards, io, simulate, solver
+from diffastro_bayes import __version__, cards, io, memory, simulate, solver
 from diffastro_bayes.errors import SweepError
 from diffastro_bayes.infer import fit
 from diffastro_bayes.physics import constants as C
@@ -307,6 +307,10 @@ def sweep_map(card: dict | None = None, seeds=None, prior_grid=None, client=None
     cons, _ = gauge.analyse(lay, card, nm0, np.asarray(ts0[:, 0]), np.asarray(ts0[:, 1]))
 
     # members: seeds (slowest) x prior settings
+    n_members = len(seed_list) * len(settings)
+    memory.check(memory.estimate_sweep(lay.n_src, lay.n_frame, lay.n_global, n_members,
+                                       batch_size or _default_batch(lay, len(cons.names), n_members),
+                                       n_obs=int(data.eta.shape[0]), n_params_star=lay.ns))
     obs = {}
     for s in seed_list:
         obs[s] = (np.asarray(data.eta), np.asarray(data.zeta)) if s is None else noise_realisation(sim, card, s)

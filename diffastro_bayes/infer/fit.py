@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import xarray as xr
 
-from diffastro_bayes import __version__, cards, errors, solver
+from diffastro_bayes import __version__, cards, errors, memory, solver
 from diffastro_bayes.physics import constants as C
 from diffastro_bayes.physics.geometry import to_tangent
 from diffastro_bayes.plate import (
@@ -162,6 +162,8 @@ def solve_map(tree: xr.DataTree, card: dict | None = None, *, progress: bool = F
     """MAP of the plate model and its Laplace covariance, for an observation DataTree."""
     card = card if card is not None else recorded_card(tree)
     lay = layout_from(tree, card)
+    memory.check(memory.estimate_map(lay.n_src, lay.n_frame, lay.n_global, n_obs=tree["observed_data"].sizes["obs"],
+                                     n_params_star=lay.ns))
     data = data_from(tree)
     source_id = np.asarray(tree["constant_data"]["source_id"].values)
     check_determined(lay, data, source_id)
@@ -378,6 +380,8 @@ def fit_tree(tree: xr.DataTree, res: MapResult, *, n_draws: int | None = None, s
     lay = res.layout
     coords = _coords(tree, lay)
     n_draws = n_draws or res.card["solver"]["n_draws"]
+    memory.check(memory.estimate_map(lay.n_src, lay.n_frame, lay.n_global, n_draws, n_obs=int(res.data.eta.shape[0]),
+                                     n_params_star=lay.ns))
     draws = laplace_draws(res, n_draws, seed)
     post = params_dataset({k: np.asarray(v)[None] for k, v in draws.items()}, lay, coords, ("chain", "draw"))
     gauge_desc = "; ".join(res.constraints.names) if res.constraints.names else "none (prior-only regularisation)"

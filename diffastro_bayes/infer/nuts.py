@@ -44,7 +44,7 @@ import xarray as xr
 from numpyro.infer.hmc import hmc
 from numpyro.infer.util import potential_energy
 
-from diffastro_bayes import __version__, cards, errors, solver
+from diffastro_bayes import __version__, cards, errors, memory, solver
 from diffastro_bayes.infer import fit, model
 from diffastro_bayes.plate import Layout, residuals, unpack
 
@@ -432,6 +432,9 @@ def fit_nuts(sim_tree: xr.DataTree, card: dict, *, chains=None, warmup=None, dra
         run_card = copy.deepcopy(card)
         run_card["gauge"]["mode"] = "prior"
         cards.validate(run_card)
+    lay = fit.layout_from(sim_tree, run_card)
+    memory.check(memory.estimate_nuts(lay.n_src, lay.n_frame, lay.n_global, chains, draws, n_params_star=lay.ns,
+                                      n_obs=sim_tree["observed_data"].sizes["obs"], dense=pre != "plain"))
     t0 = time.perf_counter()
     res = fit.solve_map(sim_tree, run_card, progress=progress)
     t_map = time.perf_counter() - t0

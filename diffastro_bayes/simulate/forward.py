@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import xarray as xr
 
-from diffastro_bayes import __version__, cards
+from diffastro_bayes import __version__, cards, memory
 from diffastro_bayes.errors import SimulationError
 from diffastro_bayes.io.catalogue import load_catalogue
 from diffastro_bayes.physics import constants as C
@@ -319,11 +319,14 @@ def simulate(card: dict | None = None, seed: int = 0, *, progress: bool = False)
     ss = np.random.SeedSequence(int(seed))
     rng_cat, rng_cal, rng_noise = (np.random.default_rng(s) for s in ss.spawn(3))
     law = scanning.build_scan(card)
+    if not card["scenario"]["catalogue"]:  # refuse a field too big for this machine before drawing it
+        memory.check(memory.estimate_simulation(memory.expected_stars(card["scenario"]), law.n_frames))
     flags = flags_from_card(card)
     rows = (card["instrument"]["ccd_rows"][0], len(card["instrument"]["ccd_rows"]))
     zeta_ref = zeta_reference(card)
 
     cat = make_catalogue(card, law, rng_cat)
+    memory.check(memory.estimate_simulation(len(cat), law.n_frames))
     cal_al, cal_ac = draw_calibration(card, rng_cal)
     state = ephemeris.gaia_state(law.jd(law.frame_t))
     stars = Stars(*(jnp.asarray(getattr(cat, k), dtype=jnp.float64) for k in ("ra", "dec", "pmra", "pmdec", "parallax")))

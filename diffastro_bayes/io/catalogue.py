@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from diffastro_bayes.errors import CatalogueError
-from diffastro_bayes.io.atomic import atomic_output
+from diffastro_bayes.io.atomic import write_text
 from diffastro_bayes.physics.catalogue import Catalogue
 from diffastro_bayes.physics.constants import DEG2RAD, MAS2RAD, MASYR2RADDAY
 
@@ -158,8 +158,9 @@ def load_catalogue(path) -> Catalogue:
 def save_catalogue(cat: Catalogue, path) -> None:
     """Write ``cat`` as ECSV (Gaia column names and units) atomically.
 
-    The table goes to a temporary file in the target directory, which then replaces
-    ``path`` (``os.replace``).  ``path`` must end in ``.ecsv``.
+    The table is rendered in memory and written by :mod:`diffastro_bayes.io.atomic` (a
+    temporary file in the target directory, then ``os.replace``).  ``path`` must end in
+    ``.ecsv``.
     """
     path = Path(path)
     if path.suffix.lower() != ".ecsv":
@@ -169,5 +170,12 @@ def save_catalogue(cat: Catalogue, path) -> None:
         raise CatalogueError(f"directory does not exist: {directory}")
     table = cat.to_table()
     table.meta["comments"] = ["diffastro_bayes catalogue (Gaia archive names and units)"]
-    with atomic_output(path) as tmp:
-        table.write(tmp, format="ascii.ecsv", overwrite=True)
+
+    def render():  # in memory, signals deferred (io.atomic.serialise), then one atomic write
+        import io as _io
+
+        buf = _io.StringIO()
+        table.write(buf, format="ascii.ecsv")
+        return buf.getvalue()
+
+    write_text(path, render)

@@ -12,7 +12,7 @@ def cmd_forecast(args):
 
     outputs = {"--csv": args.csv}
     if args.sim:
-        options.check_outputs(outputs, [args.sim, *options.card_inputs(args.card)])
+        io.check_outputs(outputs, [args.sim, *options.card_inputs(args.card)])
         # the geometry is all a forecast reads: a fit file (which copies its observations) will do
         tree = io.read_tree(args.sim, kinds=("simulation", *io.FIT_KINDS), command="forecast --sim")
         io.validate_observations(tree, args.sim)
@@ -25,7 +25,7 @@ def cmd_forecast(args):
             card = cards.load_card(args.card, args.set)
     else:
         card = cards.load_card(args.card, args.set)
-        options.check_outputs(outputs, options.card_inputs(args.card, card))
+        io.check_outputs(outputs, options.card_inputs(args.card, card))
         tree = simulate.simulate(card, seed=args.seed)
     fc = forecast(tree, card)
     print(format_forecast(fc))

@@ -14,7 +14,6 @@ no layer below ``cli``).
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 SEED_MAX = 2**32 - 1
@@ -67,39 +66,3 @@ def card_inputs(card_arg, card: dict | None = None) -> list[Path]:
     if card is not None and card.get("scenario", {}).get("catalogue"):
         paths.append(Path(card["scenario"]["catalogue"]))
     return paths
-
-
-def check_outputs(outputs: dict, inputs=()) -> None:
-    """Every output file (``{option: path}``) writable, distinct and none an input."""
-    from diffastro_bayes import io
-
-    io.check_outputs(outputs, [p for p in inputs if p is not None])
-
-
-def check_output_dir(path, inputs=(), names=()) -> Path:
-    """An output directory, checked without creating it: not a file, its parent exists
-    and is writable, it is not an input, and none of the files ``names`` it will hold
-    is an input.  ``io.check_output_dir`` creates it once the inputs have been read."""
-    from diffastro_bayes.errors import OutputError
-
-    path = Path(path)
-    inputs = [Path(p) for p in inputs if p is not None]
-    if path.exists() and not path.is_dir():
-        raise OutputError(f"--out {path} exists and is not a directory")
-    for inp in inputs:
-        if path.exists() and inp.exists() and os.path.samefile(path, inp) or path.resolve() == inp.resolve():
-            raise OutputError(f"--out {path} is the input {inp}")
-    if path.exists():
-        if not os.access(path, os.W_OK | os.X_OK):
-            raise OutputError(f"output directory {path} is not writable")
-    else:
-        parent = path.parent
-        if not parent.is_dir():
-            raise OutputError(f"cannot create the output directory {path}: {parent} does not exist")
-        if not os.access(parent, os.W_OK | os.X_OK):
-            raise OutputError(f"cannot create the output directory {path}: {parent} is not writable")
-    from diffastro_bayes import io
-
-    for name in names:
-        io.check_not_input(path / name, *inputs, what=f"--out {path}: {name}")
-    return path

@@ -17,7 +17,7 @@ def cmd_simulate(args):
     from diffastro_bayes import io, simulate
 
     card = _card(args)
-    options.check_outputs({"--out": args.out}, options.card_inputs(args.card, card))
+    io.check_outputs({"--out": args.out}, options.card_inputs(args.card, card))
     t0 = time.perf_counter()
     tree = simulate.simulate(card, seed=args.seed)
     io.write_tree(tree, args.out)
@@ -46,7 +46,7 @@ def cmd_solve(args):
     from diffastro_bayes.infer import fit
 
     _check_nuts_options(args)
-    options.check_outputs({"--out": args.out}, [args.input, *options.card_inputs(args.card)])
+    io.check_outputs({"--out": args.out}, [args.input, *options.card_inputs(args.card)])
     sim = io.read_tree(args.input, kinds=("simulation",), command="solve")
     card = cards.load_card(args.card, args.set) if args.card else _recorded(sim, args.set)
     opts = {k: v for k, v in (("chains", args.chains), ("warmup", args.warmup), ("draws", args.draws),
@@ -95,8 +95,8 @@ def cmd_run(args):
 
     card = _card(args)
     names = ("sim.nc", "fit.nc", "stability.csv")
-    out = options.check_output_dir(args.out, options.card_inputs(args.card, card), names)
-    io.check_output_dir(out)
+    out = io.check_output_dir(args.out, options.card_inputs(args.card, card), names)
+    io.make_output_dir(out)
     t0 = time.perf_counter()
     sim = simulate.simulate(card, seed=args.seed)
     io.write_tree(sim, out / "sim.nc")
@@ -105,8 +105,7 @@ def cmd_run(args):
     io.write_tree(tree, out / "fit.nc")
     t2 = time.perf_counter()
     table = diagnostics.stability_table(tree)
-    with io.atomic_output(out / "stability.csv") as tmp:
-        table.to_csv(tmp, index=False)
+    io.write_csv(out / "stability.csv", table)
     al, ac = diagnostics.normalized_residual_std(tree)
     n_src = sim["constant_data"].sizes["source"]
     print(f"card '{card['name']}', seed {args.seed}: {n_src} stars, {sim['observed_data'].sizes['obs']} "

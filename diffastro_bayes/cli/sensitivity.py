@@ -45,7 +45,7 @@ def cmd_sensitivity(args):
         with_log_groups,
     )
 
-    options.check_outputs(_csv_outputs(args), [args.fit])
+    io.check_outputs(_csv_outputs(args), [args.fit])
     tree = io.read_tree(args.fit, kinds=io.FIT_KINDS, command="sensitivity")
     if not ("log_prior" in tree.children and "log_likelihood" in tree.children):
         print("note: the file has no log_prior/log_likelihood groups; computing them from its posterior draws")

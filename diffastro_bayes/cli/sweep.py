@@ -24,7 +24,7 @@ def cmd_sweep(args):
     if args.workers is not None and args.workers < 1:
         raise SweepError("--workers must be at least 1")
     if args.input:
-        options.check_outputs({"--out": args.out}, [args.input, *options.card_inputs(args.card)])
+        io.check_outputs({"--out": args.out}, [args.input, *options.card_inputs(args.card)])
         sim = io.read_tree(args.input, kinds=("simulation",), command="sweep --input")
         card = cards.load_card(args.card, args.set) if args.card else fit.recorded_card(sim)
         if args.set and not args.card:
@@ -34,7 +34,7 @@ def cmd_sweep(args):
     else:
         sim = None
         card = cards.load_card(args.card, args.set)
-        options.check_outputs({"--out": args.out}, options.card_inputs(args.card, card))
+        io.check_outputs({"--out": args.out}, options.card_inputs(args.card, card))
     seeds = parse_seeds(args.seeds) if args.seeds else None
     grid = dict(parse_prior_option(p) for p in args.prior) if args.prior else None
     t0 = time.perf_counter()

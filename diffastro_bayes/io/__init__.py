@@ -6,11 +6,14 @@ from .atomic import (  # noqa: F401
     atomic_output,
     check_not_input,
     check_output_dir,
+    make_output_dir,
     check_output_path,
     check_outputs,
     one_line,
+    serialise,
     write_bytes,
     write_csv,
+    write_figure,
     write_text,
 )
 from .trees import (  # noqa: F401

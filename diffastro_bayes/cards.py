@@ -1,10 +1,17 @@
 """Model cards: TOML files that hold a scenario, the effects switched on, the
 analyst's model, its priors and the solver settings.
 
-A card is validated against :data:`DEFAULTS`: every key must exist there (unknown
-keys are an error, so a typo never silently falls back to a default), have the
-same type, and pass the range checks in :func:`validate`.  ``--set key=value``
-overrides (``scan.n_transits=4``) are parsed as TOML values.
+One default card: the shipped ``default.toml`` (:func:`default_card`,
+``load_card(None)``).  :data:`DEFAULTS` is the *schema* a card is read against, not a
+card: every key must exist there (unknown keys are an error, so a typo never silently
+falls back to a default), have the same type, and pass the range checks in
+:func:`validate`; a card file is merged over it, so it also fills the keys a card file
+leaves out.
+
+Overrides go through one function, :func:`override` (``--set key=value`` strings,
+``scan.n_transits=4``, or a nested or dotted-key dict), and values given as text
+through one parser, :func:`parse_value` (a TOML value, or a bare string); grids
+(``--prior``, ``--sweep``: ``KEY=v1,v2``) through :func:`parse_grid`.
 
 Prior scales are in the units named in the comments of ``DEFAULTS``.
 """
@@ -13,8 +20,8 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import tomllib
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -104,6 +111,12 @@ DEFAULTS: dict[str, Any] = {
         "target_accept": 0.8,
     },
 }
+
+"""The card schema: every key a card may hold, with its type (the type of the value here)
+and unit (the comments).  A card file is merged over it, so these values fill the keys a
+card leaves out; it is never used as a card by itself (its ``priors.pm.scale`` of
+47 mas/yr is the population prior of the paper's cards, not the default card's 1000
+mas/yr): the default card is the shipped ``default.toml``, see :func:`default_card`."""
 
 PRIOR_FAMILIES = ("flat", "normal", "student_t", "laplace")
 MAX_STARS = 1e6  # synthetic fields: every star x frame pair is held in memory
@@ -230,21 +243,125 @@ def validate(card: dict) -> dict:
     return card
 
 
+def likelihood_df(card: dict) -> float | None:
+    """Student-t degrees of freedom of the card's likelihood, or None for the Gaussian one."""
+    m = card["model"]
+    return m["student_t_df"] if m["likelihood"] == "student_t" else None
+
+
+# --- values, overrides and grids --------------------------------------------------------------
+
+
+def parse_value(text: str):
+    """One value given as text (``--set``, ``--prior``, ``--sweep``): a TOML value
+    (``4``, ``4.5``, ``true``, ``"x"``, ``[1, 2]``), or else the text itself as a bare
+    string (``student_t`` needs no quotes)."""
+    text = text.strip()
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def _split_key(item: str, option: str, form: str) -> tuple[str, str]:
+    if "=" not in item:
+        raise CardError(f"{option} expects {form}, got {item!r}")
+    key, raw = item.split("=", 1)
+    key = key.strip()
+    if not key or any(not p.strip() for p in key.split(".")):
+        raise CardError(f"{option} expects {form}, got {item!r}")
+    return key, raw.strip()
+
+
+def _split_values(raw: str) -> list[str]:
+    """``"1, [2, 3], 'a,b'"`` -> ``["1", "[2, 3]", "'a,b'"]``: commas inside brackets or
+    quotes do not separate values."""
+    out, depth, quote, start = [], 0, "", 0
+    for i, ch in enumerate(raw):
+        if quote:
+            quote = "" if ch == quote else quote
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            out.append(raw[start:i])
+            start = i + 1
+    out.append(raw[start:])
+    return [t.strip() for t in out]
+
+
+def parse_grid(item: str, option: str = "--sweep") -> tuple[str, list]:
+    """``"priors.pm.scale=10,47,100"`` -> ``("priors.pm.scale", [10, 47, 100])``: the
+    grid syntax of ``--prior`` and ``--sweep``, each value read by :func:`parse_value`."""
+    key, raw = _split_key(item, option, "KEY=V1,V2,...")
+    values = _split_values(raw)
+    if any(not v for v in values):
+        raise CardError(f"{option} {item!r} has an empty value")
+    return key, [parse_value(v) for v in values]
+
+
+def parse_grids(items: list[str] | None, option: str = "--sweep") -> dict[str, list]:
+    """Several :func:`parse_grid` items as ``{key: values}`` (a key given twice is an error)."""
+    grid: dict[str, list] = {}
+    for item in items or []:
+        key, values = parse_grid(item, option)
+        if key in grid:
+            raise CardError(f"{option} gives {key!r} twice")
+        grid[key] = values
+    return grid
+
+
 def parse_set(items: list[str] | None) -> dict:
-    """``["scan.n_transits=4", "name='x'"]`` -> nested dict (values parsed as TOML)."""
+    """``["scan.n_transits=4", "name='x'"]`` -> nested dict (values by :func:`parse_value`)."""
     out: dict = {}
     for item in items or []:
-        if "=" not in item:
-            raise CardError(f"--set expects key=value, got {item!r}")
-        key, raw = item.split("=", 1)
-        key = key.strip()
-        try:
-            value = tomllib.loads(f"v = {raw.strip()}")["v"]
-        except tomllib.TOMLDecodeError:
-            value = raw.strip()  # bare strings need no quotes
-        if not set_key(out, key, value):
+        key, raw = _split_key(item, "--set", "key=value")
+        if not set_key(out, key, parse_value(raw)):
             raise CardError(f"--set {item!r} conflicts with an earlier --set")
     return out
+
+
+def _nested(overrides: list[str] | dict | None) -> dict:
+    """Overrides as one nested dict: ``--set`` strings, or a dict whose keys may be dotted
+    (``{"priors.pm.scale": 10}``) or nested (``{"priors": {"pm": {"scale": 10}}}``)."""
+    if not overrides:
+        return {}
+    if isinstance(overrides, (list, tuple)):
+        return parse_set(list(overrides))
+    if not isinstance(overrides, dict):
+        raise CardError(f"card overrides must be a list of key=value strings or a dict, got {overrides!r}")
+    out: dict = {}
+
+    def put(key, value):
+        if isinstance(value, dict) and value:
+            for k, v in value.items():
+                put(f"{key}.{k}", v)
+            return
+        node = out
+        parts = key.split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise CardError(f"card override {key!r} conflicts with another override")
+        if parts[-1] in node and node[parts[-1]] != value:
+            raise CardError(f"card override {key!r} is given twice")
+        node[parts[-1]] = copy.deepcopy(value)
+
+    for key, value in overrides.items():
+        put(str(key), value)
+    return out
+
+
+def override(card: dict, overrides: list[str] | dict | None) -> dict:
+    """A validated deep copy of ``card`` with ``overrides`` applied: ``--set`` strings
+    (``["scan.n_transits=4"]``) or a dict, nested or with dotted keys.  An unknown key,
+    a wrong type or an out-of-range value is a one-line :class:`CardError` naming the key."""
+    out = copy.deepcopy(card)
+    _merge(out, _nested(overrides))
+    return validate(out)
 
 
 def set_key(tree: dict, key: str, value) -> bool:
@@ -261,56 +378,97 @@ def set_key(tree: dict, key: str, value) -> bool:
 
 
 def get_key(tree: dict, key: str):
-    """The value at dotted ``key`` of a nested dict (KeyError if absent)."""
+    """The value at dotted ``key`` of a card (:class:`CardError` naming it if absent)."""
     node = tree
     for p in key.split("."):
+        if not isinstance(node, dict) or p not in node:
+            raise CardError(f"unknown card key {key!r}")
         node = node[p]
     return node
 
 
+# --- shipped cards and card files --------------------------------------------------------------
+
+
 def builtin_cards_dir() -> Path:
-    """Directory of the cards shipped with the package (``models/`` in the repo)."""
-    repo = Path(__file__).resolve().parent.parent / "models"
-    if repo.is_dir():
-        return repo
-    return Path(str(resources.files("diffastro_bayes") / "cards"))
+    """Directory of the cards shipped with the package: ``diffastro_bayes/cards`` in an
+    installed wheel, ``models/`` in a source checkout.  A :class:`CardError` if neither
+    holds ``default.toml`` (a broken install): never a silent fallback."""
+    here = Path(__file__).resolve().parent
+    packaged = here / "cards"  # the wheel's force-include of models/
+    checkout = here.parent / "models"
+    for cand in (packaged, checkout):
+        if (cand / "default.toml").is_file():
+            return cand
+    raise CardError(f"the shipped model cards are missing (no default.toml in {packaged} or {checkout}); "
+                    "reinstall diffastro_bayes")
+
+
+def _shipped_names() -> str:
+    return ", ".join(sorted(q.stem for q in builtin_cards_dir().glob("*.toml")))
 
 
 def resolve_card_path(name_or_path: str | Path) -> Path:
-    """A card file path, or the name of a shipped card (``full_g16``)."""
-    p = Path(name_or_path)
-    if p.suffix == ".toml" and p.exists():
+    """The file of a card argument.
+
+    An argument with a path separator or ending in ``.toml`` is a path and must be an
+    existing ``.toml`` file; anything else is the name of a shipped card (``full_g16``).
+    Nothing falls back: a missing path, a file without the ``.toml`` suffix and an
+    unknown name are each a one-line :class:`CardError`."""
+    text = str(name_or_path)
+    p = Path(text)
+    seps = {"/", os.sep} | ({os.altsep} if os.altsep else set())
+    if any(s in text for s in seps) or text.endswith(".toml"):
+        if not p.exists():
+            raise CardError(f"no card file '{text}': it does not exist")
+        if not p.is_file():
+            raise CardError(f"card '{text}' is not a file")
+        if p.suffix != ".toml":
+            raise CardError(f"card '{text}' is not a card file: card files end in .toml")
         return p
-    cand = builtin_cards_dir() / f"{Path(name_or_path).stem}.toml"
-    if cand.exists():
+    cand = builtin_cards_dir() / f"{text}.toml"
+    if cand.is_file():
         return cand
     if p.exists():
-        return p
-    known = ", ".join(sorted(q.stem for q in builtin_cards_dir().glob("*.toml")))
-    raise CardError(f"no card '{name_or_path}' (not a file; shipped cards: {known})")
+        raise CardError(f"card '{text}' is not a shipped card, and the file or folder of that name is no card file: "
+                        "card files end in .toml")
+    raise CardError(f"no card '{text}' (neither a .toml file nor a shipped card: {_shipped_names()})")
+
+
+def _read_card_file(path: Path) -> dict:
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise CardError(f"{path}: not UTF-8 text (byte {err.start}: {err.reason}); card files are UTF-8 TOML") from None
+    except OSError as err:
+        raise CardError(f"{path}: cannot read the card ({err.strerror or err})") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise CardError(f"{path}: not valid TOML ({err})") from None
 
 
 def load_card(name_or_path: str | Path | None = None, overrides: list[str] | dict | None = None) -> dict:
-    """Load, merge over the defaults, apply overrides and validate a card."""
+    """Load a card file or shipped card (``None``: the default card, ``default.toml``),
+    merged over the schema :data:`DEFAULTS`, with ``overrides`` (see :func:`override`)
+    applied; validated."""
+    path = resolve_card_path("default" if name_or_path is None else name_or_path)
+    data = _read_card_file(path)
     card = copy.deepcopy(DEFAULTS)
-    if name_or_path is not None:
-        path = resolve_card_path(name_or_path)
-        try:
-            data = tomllib.loads(path.read_text())
-        except tomllib.TOMLDecodeError as err:
-            raise CardError(f"{path}: not valid TOML ({err})") from None
-        _merge(card, data)
-        if "name" not in data:
-            card["name"] = path.stem
-    else:
-        card = load_card("default") if (builtin_cards_dir() / "default.toml").exists() else card
-    if overrides:
-        _merge(card, parse_set(overrides) if isinstance(overrides, list) else overrides)
-    return validate(card)
+    _merge(card, data)
+    if "name" not in data:
+        card["name"] = path.stem
+    return override(card, overrides)
+
+
+def default_card(overrides: list[str] | dict | None = None) -> dict:
+    """The default card: the shipped ``default.toml`` (with ``overrides``)."""
+    return load_card(None, overrides)
 
 
 def card_from_dict(data: dict) -> dict:
-    """Validate a card given as a (possibly partial) nested dict."""
+    """Validate a complete card, or a partial one merged over the schema :data:`DEFAULTS`
+    (a recorded card, a test's small scenario)."""
     card = copy.deepcopy(DEFAULTS)
     _merge(card, data)
     return validate(card)

@@ -177,7 +177,7 @@ def test_one_chain_reuses_the_compiled_sampler(toy, toy_nuts):
 
 def test_unknown_preconditioner_is_a_card_error(toy):
     tree, card, _ = toy
-    with pytest.raises(Exception, match="preconditioner"):
+    with pytest.raises(errors.CardError, match="preconditioner"):
         nuts.fit_nuts(tree, card, preconditioner="diagonal", progress=False)
 
 

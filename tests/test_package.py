@@ -55,3 +55,131 @@ def test_set_overrides_parse_toml_values():
                                        "priors.pm.scale=10"])
     assert card["scan"]["n_transits"] == 4 and card["model"]["likelihood"] == "student_t"
     assert card["effects"]["noise"] is False and card["priors"]["pm"]["scale"] == 10.0
+
+
+# --- one override mechanism, one value parser ------------------------------------------------------
+
+
+def test_grid_values_are_toml_values():
+    assert cards.parse_grid("model.quadratic=true,false") == ("model.quadratic", [True, False])
+    assert cards.parse_grid("priors.pm.scale=10, 47.5,1e2") == ("priors.pm.scale", [10, 47.5, 100.0])
+    assert cards.parse_grid("model.likelihood=normal,'student_t'") == ("model.likelihood", ["normal", "student_t"])
+    assert cards.parse_grid("instrument.ccd_rows=[1, 2],[2, 3]") == ("instrument.ccd_rows", [[1, 2], [2, 3]])
+    assert cards.parse_value("true") is True and cards.parse_value("student_t") == "student_t"
+    with pytest.raises(errors.CardError, match="twice"):
+        cards.parse_grids(["priors.pm.scale=1", "priors.pm.scale=2"], "--prior")
+    with pytest.raises(errors.CardError, match="empty value"):
+        cards.parse_grid("priors.pm.scale=1,,2")
+
+
+@pytest.mark.parametrize("text", ["priors.pm.scale=10,47,100", "priors.cal.family=normal,laplace",
+                                  "priors.pm.df=3.5,true", "model.quadratic=true,false"])
+def test_prior_and_sweep_options_parse_alike(text):
+    """``diffastro sweep --prior`` and ``diffastro sensitivity --sweep`` read the same text the same way."""
+    assert cards.parse_grids([text], "--prior") == cards.parse_grids([text], "--sweep") == dict([cards.parse_grid(text)])
+
+
+def test_override_takes_set_strings_nested_and_dotted_dicts():
+    base = cards.default_card()
+    a = cards.override(base, ["priors.pm.scale=10", "model.quadratic=true"])
+    b = cards.override(base, {"priors": {"pm": {"scale": 10}}, "model": {"quadratic": True}})
+    c = cards.override(base, {"priors.pm.scale": 10.0, "model.quadratic": True})
+    assert a == b == c and a["priors"]["pm"]["scale"] == 10.0 and a["model"]["quadratic"] is True
+    assert base == cards.default_card()  # a copy: the base is untouched
+    assert cards.override(base, None) == base and cards.override(base, None) is not base
+    with pytest.raises(errors.CardError, match="scan.n_transits must be at least 1"):
+        cards.override(base, {"scan.n_transits": 0})  # validated
+
+
+@pytest.mark.parametrize("how", ["set", "nested", "dotted", "prior", "sweep"])
+def test_unknown_key_is_one_card_error_naming_it(how):
+    from diffastro_bayes.analysis import sensitivity, sweep
+
+    base = cards.default_card()
+    with pytest.raises(errors.CardError) as info:
+        if how == "set":
+            cards.load_card(None, ["priors.pmx.scale=3"])
+        elif how == "nested":
+            cards.override(base, {"priors": {"pmx": {"scale": 3.0}}})
+        elif how == "dotted":
+            cards.override(base, {"priors.pmx.scale": 3.0})
+        elif how == "prior":  # refused before any simulation or fit
+            sweep.sweep_map(base, None, cards.parse_grids(["priors.pmx.scale=1,2"], "--prior"), progress=False)
+        else:  # refused before the baseline fit (no observations are needed to see it)
+            sensitivity.prior_sweep(None, base, cards.parse_grids(["priors.pmx.scale=1,2"], "--sweep"))
+    msg = str(info.value)
+    assert "priors.pmx" in msg and "\n" not in msg
+
+
+# --- one default card ----------------------------------------------------------------------------
+
+
+def test_one_default_card():
+    card = cards.default_card()
+    assert card == cards.load_card(None) == cards.load_card("default")
+    assert card == cards.load_card(cards.builtin_cards_dir() / "default.toml")
+    assert card["priors"]["pm"]["scale"] == 1000.0  # the shipped card's, not the schema's 47 mas/yr
+    assert cards.DEFAULTS["priors"]["pm"]["scale"] == 47.0
+    assert "schema" in cards.__doc__
+
+
+def test_functions_without_a_card_take_the_default_card(monkeypatch):
+    from diffastro_bayes import simulate
+    from diffastro_bayes.analysis import sweep
+
+    class Taken(Exception):
+        pass
+
+    def default_card(*a, **k):
+        raise Taken
+
+    monkeypatch.setattr(cards, "default_card", default_card)
+    for call in (lambda: simulate.simulate(None), lambda: sweep.sweep_map(None, progress=False)):
+        with pytest.raises(Taken):
+            call()
+
+
+def test_missing_shipped_cards_are_an_error(tmp_path, monkeypatch):
+    """No silent fallback to the schema when the shipped cards are not installed."""
+    fake = tmp_path / "site" / "diffastro_bayes"
+    fake.mkdir(parents=True)
+    monkeypatch.setattr(cards, "__file__", str(fake / "cards.py"))
+    with pytest.raises(errors.CardError, match="shipped model cards are missing"):
+        cards.builtin_cards_dir()
+    with pytest.raises(errors.CardError, match="shipped model cards are missing"):
+        cards.load_card(None)
+
+
+# --- card paths ---------------------------------------------------------------------------------------
+
+
+def test_card_argument_is_a_path_or_a_shipped_name(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert cards.resolve_card_path("full_g13") == cards.builtin_cards_dir() / "full_g13.toml"
+    mine = tmp_path / "full_g13.toml"
+    mine.write_text("name = 'mine'\n[scan]\nn_transits = 2\n")
+    assert cards.load_card("full_g13.toml")["name"] == "mine"  # ends in .toml: the file here
+    assert cards.load_card("full_g13")["name"] == "full_g13"  # a name: the shipped card
+    cases = [
+        ("nosuch/full_g13.toml", "no card file 'nosuch/full_g13.toml': it does not exist"),  # no fallback by stem
+        ("full_g99.toml", "no card file 'full_g99.toml'"),
+        (str(tmp_path / "full_g13"), "card files end in .toml"),  # a path without the suffix
+        ("nosuchcard", "no card 'nosuchcard'"),
+    ]
+    (tmp_path / "plain").write_text("name = 'plain'\n")
+    cases.append(("plain", "card files end in .toml"))  # an existing file without the suffix
+    (tmp_path / "full_g13").write_text("name = 'x'\n")
+    (tmp_path / "folder.toml").mkdir()
+    cases.append(("folder.toml", "is not a file"))
+    for arg, needle in cases:
+        with pytest.raises(errors.CardError, match=None) as info:
+            cards.load_card(arg)
+        assert needle in str(info.value) and "\n" not in str(info.value), (arg, str(info.value))
+
+
+def test_non_utf8_card_is_one_card_error(tmp_path):
+    bad = tmp_path / "latin1.toml"
+    bad.write_bytes("description = 'Ångström'\n".encode("latin-1"))
+    with pytest.raises(errors.CardError, match="not UTF-8") as info:
+        cards.load_card(bad)
+    assert "\n" not in str(info.value) and str(bad) in str(info.value)

@@ -97,3 +97,29 @@ def test_sensitivity_cli_and_block_table(small_fit, tmp_path, capsys):
         # the diagnosis falls back to the prior share where psense does not resolve the block
         if not (np.isfinite(tab.loc[block, "prior"]) and np.isfinite(tab.loc[block, "likelihood"])):
             assert tab.loc[block, "diagnosis"].startswith("prior-informed" if v.max() >= 0.05 else "likelihood")
+
+
+def test_sensitivity_cli_sweep_values_are_toml(small_fit, tmp_path, capsys, monkeypatch):
+    """``--sweep model.quadratic=true,false`` passes booleans (not the strings), the same
+    grid ``cards.parse_grid`` (and so ``diffastro sweep --prior``) reads; an unknown key
+    is one error line naming it, before any refit."""
+    from diffastro_bayes import cards, errors
+
+    path = io.write_tree(small_fit, tmp_path / "fit.nc")
+    seen = {}
+
+    def fake(tree, grid=None, **kw):
+        seen["grid"] = grid
+        raise errors.CardError("stop here")
+
+    monkeypatch.setattr(sensitivity, "prior_sweep", fake)
+    argv = ["sensitivity", str(path), "--noise-shuffles", "2", "--sweep", "model.quadratic=true,false",
+            "priors.pm.scale=10,47"]
+    assert cli.main(argv) == 2
+    assert seen["grid"] == {"model.quadratic": [True, False], "priors.pm.scale": [10, 47]}
+    assert seen["grid"] == cards.parse_grids(argv[-2:], "--prior")
+    monkeypatch.undo()
+    capsys.readouterr()
+    assert cli.main(["sensitivity", str(path), "--noise-shuffles", "2", "--sweep", "model.quadx=true"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "model.quadx" in err[0] and "Traceback" not in err[0]

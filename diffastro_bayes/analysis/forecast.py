@@ -33,7 +33,7 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
-from diffastro_bayes import solver
+from diffastro_bayes import cards, solver
 from diffastro_bayes.infer import fit
 from diffastro_bayes.physics import constants as C
 from diffastro_bayes.plate import data_from, layout_from, unpack
@@ -173,7 +173,7 @@ def forecast(tree: xr.DataTree, card: dict | None = None) -> Forecast:
     theta_s, theta_g = fit.initial_guess(lay, data)
     nm0 = solver.normal_at(lay, theta_s, theta_g, data, idx, prior, fisher=True, with_prior=False)
     cons, _ = gauge.analyse(lay, card, nm0, np.asarray(theta_s[:, 0]), np.asarray(theta_s[:, 1]))
-    t_df = card["model"]["student_t_df"] if card["model"]["likelihood"] == "student_t" else None
+    t_df = cards.likelihood_df(card)
     nm = solver.normal_at(lay, theta_s, theta_g, data, idx, prior, t_df=t_df, fisher=True, with_prior=True)
     fac, _ = solver.factorize(nm, cons.arrays())
     fit._check_rank(fac, lay, cons)
@@ -223,7 +223,7 @@ def predicted_stability(tree: xr.DataTree, leverage, bins=None) -> pd.DataFrame:
 
 def forecast_card(card_name=None, overrides=None, seed: int = 0) -> Forecast:
     """Simulate a card's geometry (noise as in the card; it does not enter) and forecast it."""
-    from diffastro_bayes import cards, simulate
+    from diffastro_bayes import simulate
 
     card = cards.load_card(card_name, overrides)
     return forecast(simulate.simulate(card, seed=seed), card)

@@ -28,7 +28,6 @@ the reference positions against the baseline fit and the stability table of each
 
 from __future__ import annotations
 
-import copy
 import time
 from dataclasses import dataclass
 
@@ -36,7 +35,7 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
-from diffastro_bayes import cards, errors
+from diffastro_bayes import cards
 from diffastro_bayes.physics import constants as C
 
 THRESHOLD = 0.05
@@ -244,7 +243,7 @@ def with_log_groups(tree: xr.DataTree, n_loglik: int = 200) -> xr.DataTree:
     card = fit.recorded_card(tree)
     lay, data = layout_from(tree, card), data_from(tree)
     prior = solver.prior_vectors(card, lay)
-    t_df = card["model"]["student_t_df"] if card["model"]["likelihood"] == "student_t" else None
+    t_df = cards.likelihood_df(card)
     post = tree["posterior"].to_dataset()
     names = [k for k in post.data_vars]
     C_, D = post.sizes["chain"], post.sizes["draw"]
@@ -281,19 +280,6 @@ class SweepResult:
     stability: pd.DataFrame
     baseline: pd.DataFrame
     result: object = None  # the baseline fit.MapResult (reusable as the next sweep's baseline)
-
-
-def _set_key(card: dict, key: str, value):
-    """A validated copy of ``card`` with the existing dotted ``key`` set to ``value``."""
-    try:
-        cards.get_key(card, key)
-    except (KeyError, TypeError):
-        raise errors.CardError(f"unknown card key '{key}'") from None
-    nested: dict = {}
-    cards.set_key(nested, key, value)
-    out = copy.deepcopy(card)
-    cards._merge(out, nested)
-    return cards.validate(out)
 
 
 def _light_tree(tree, res):
@@ -335,6 +321,8 @@ def prior_sweep(tree: xr.DataTree, card: dict | None = None, grid: dict | None =
     if grid is None:
         grid, relative = DEFAULT_SWEEP, True if relative is None else relative
     relative = bool(relative)
+    for key in grid:  # an unknown key is refused before the baseline fit
+        cards.get_key(card, key)
     t0 = time.perf_counter()
     base = baseline if baseline is not None else fit.solve_map(tree, card, progress=progress)
     base_p = {k: np.asarray(v) for k, v in base.params.items()}
@@ -347,9 +335,9 @@ def prior_sweep(tree: xr.DataTree, card: dict | None = None, grid: dict | None =
     for key, values in grid.items():
         for v in values:
             ref = cards.get_key(card, key)
-            numeric = isinstance(v, (int, float)) and isinstance(ref, (int, float)) and not isinstance(ref, bool)
+            numeric = all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in (v, ref))
             value = v * ref if (relative and numeric) else v
-            c = _set_key(card, key, value)
+            c = cards.override(card, {key: value})
             t1 = time.perf_counter()
             res = fit.solve_map(tree, c, progress=progress)
             p = {k: np.asarray(x) for k, x in res.params.items()}

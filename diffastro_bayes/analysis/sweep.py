@@ -37,10 +37,8 @@ sweep's gauge, when known) and ``constant_data`` are shared.
 
 from __future__ import annotations
 
-import copy
 import functools
 import itertools
-import tomllib
 import uuid
 
 import jax
@@ -84,23 +82,6 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def parse_prior_option(item: str) -> tuple[str, list]:
-    """``"priors.pm.scale=10,47,100"`` -> ("priors.pm.scale", [10, 47, 100]) (TOML values)."""
-    if "=" not in item:
-        raise SweepError(f"--prior expects priors.BLOCK.FIELD=V1,V2,..., got {item!r}")
-    key, raw = (s.strip() for s in item.split("=", 1))
-    values = []
-    for tok in raw.split(","):
-        tok = tok.strip()
-        try:
-            values.append(tomllib.loads(f"v = {tok}")["v"])
-        except tomllib.TOMLDecodeError:
-            values.append(tok)
-    if not key.startswith("priors.") or not raw:
-        raise SweepError(f"--prior expects priors.BLOCK.FIELD=V1,V2,..., got {item!r}")
-    return key, values
-
-
 def prior_settings(prior_grid) -> list[dict]:
     """Prior settings as a list of ``{dotted key: value}``.
 
@@ -121,22 +102,13 @@ def prior_settings(prior_grid) -> list[dict]:
     return settings
 
 
-def _nested(setting: dict) -> dict:
-    out: dict = {}
-    for key, value in setting.items():
+def card_for(card: dict, setting: dict) -> dict:
+    """The card with one prior setting (``{"priors.BLOCK.FIELD": value}``) applied (validated)."""
+    for key in setting:
         parts = key.split(".")
         if parts[0] != "priors" or len(parts) < 2:
             raise SweepError(f"a sweep may only vary [priors] entries (priors.BLOCK.FIELD), not {key!r}")
-        if not cards.set_key(out, key, value):
-            raise SweepError(f"prior setting {key!r} conflicts with another entry")
-    return out
-
-
-def card_for(card: dict, setting: dict) -> dict:
-    """The card with one prior setting applied (validated)."""
-    new = copy.deepcopy(card)
-    cards._merge(new, _nested(setting))
-    return cards.validate(new)
+    return cards.override(card, setting)
 
 
 # --- noise realisations -------------------------------------------------------------------
@@ -276,7 +248,7 @@ def sweep_map(card: dict | None = None, seeds=None, prior_grid=None, client=None
         values trade speed for memory (``lax.map`` over groups of that many).
     """
     if card is None:
-        card = fit.recorded_card(sim) if sim is not None else cards.card_from_dict({})
+        card = fit.recorded_card(sim) if sim is not None else cards.default_card()
     settings = prior_settings(prior_grid)
     member_cards = [card_for(card, s) for s in settings]  # refuse a bad grid before any work
     seed_list = [None] if seeds is None else [int(s) for s in seeds]
@@ -298,7 +270,7 @@ def sweep_map(card: dict | None = None, seeds=None, prior_grid=None, client=None
     data = data_from(sim)
     fit.check_determined(lay, data, np.asarray(sim["constant_data"]["source_id"].values))
     idx = solver.build_index(lay, data)
-    t_df = card["model"]["student_t_df"] if card["model"]["likelihood"] == "student_t" else None
+    t_df = cards.likelihood_df(card)
     priors = [solver.prior_vectors(c, lay) for c in member_cards]
 
     # the gauge: chosen once, from the base observations, as fit.solve_map chooses it

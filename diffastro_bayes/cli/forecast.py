@@ -12,10 +12,7 @@ def cmd_forecast(args):
         tree = io.read_tree(args.sim)
         io.validate_observations(tree, args.sim)
         if args.card is None:  # the observation file's own card, as 'diffastro solve' does
-            card = fit.recorded_card(tree)
-            if args.set:
-                cards._merge(card, cards.parse_set(args.set))
-                cards.validate(card)
+            card = cards.override(fit.recorded_card(tree), args.set)
         else:
             card = cards.load_card(args.card, args.set)
     else:

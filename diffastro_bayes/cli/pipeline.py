@@ -45,7 +45,7 @@ def cmd_solve(args):
 
     io.check_not_input(args.out, args.input, args.card)
     sim = io.read_tree(args.input)
-    card = cards.load_card(args.card, args.set) if args.card else _recorded(sim, args.set)
+    card = cards.load_card(args.card, args.set) if args.card else cards.override(fit.recorded_card(sim), args.set)
     opts = {k: v for k, v in (("chains", args.chains), ("warmup", args.warmup), ("draws", args.draws),
                               ("preconditioner", args.preconditioner)) if v is not None}
     t0 = time.perf_counter()
@@ -54,23 +54,6 @@ def cmd_solve(args):
     al, ac = diagnostics.normalized_residual_std(tree)
     print(f"{args.method} fit of {args.input} in {time.perf_counter() - t0:.1f} s -> {args.out}; "
           f"normalised residual std AL {al:.3f}, AC {ac:.3f}")
-    del fit
-
-
-def _recorded(sim, overrides):
-    from diffastro_bayes import cards
-    from diffastro_bayes.infer import fit
-
-    card = fit.recorded_card(sim)
-    return cards.card_from_dict({**card, **{}}) if not overrides else _override(card, overrides)
-
-
-def _override(card, overrides):
-    from diffastro_bayes import cards
-
-    base = cards.card_from_dict(card)
-    cards._merge(base, cards.parse_set(overrides))
-    return cards.validate(base)
 
 
 def cmd_run(args):

@@ -5,27 +5,8 @@ from __future__ import annotations
 # --- command line ------------------------------------------------------------------------------------
 
 
-def _parse_sweep(items):
-    from diffastro_bayes import errors
-
-    grid = {}
-    for item in items or []:
-        if "=" not in item:
-            raise errors.CardError(f"--sweep expects KEY=v1,v2,..., got {item!r}")
-        key, raw = item.split("=", 1)
-        vals = []
-        for tok in raw.split(","):
-            tok = tok.strip()
-            try:
-                vals.append(float(tok))
-            except ValueError:
-                vals.append(tok)
-        grid[key.strip()] = vals
-    return grid
-
-
 def cmd_sensitivity(args):
-    from diffastro_bayes import io
+    from diffastro_bayes import cards, io
     from diffastro_bayes.analysis.sensitivity import (
         prior_sweep,
         psense_blocks,
@@ -52,7 +33,7 @@ def cmd_sensitivity(args):
 
         write_csv(args.csv, tab)
     if args.sweep is not None:
-        grid = _parse_sweep(args.sweep) if args.sweep else None
+        grid = cards.parse_grids(args.sweep, "--sweep") if args.sweep else None
         res = prior_sweep(tree, grid=grid, relative=args.relative if grid else True, log=print)
         cols = [c for c in res.shifts.columns if not c.startswith("t_")]
         print("\nshift of the reference positions against the baseline fit [uas, uas/yr]:")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 import time
 
 # --- command line ---------------------------------------------------------------------------------
@@ -12,7 +11,6 @@ def cmd_sweep(args):
     from diffastro_bayes import cards, io
     from diffastro_bayes.analysis.sweep import (
         dask_client,
-        parse_prior_option,
         parse_seeds,
         sweep_map,
     )
@@ -22,16 +20,12 @@ def cmd_sweep(args):
     if args.input:
         io.check_not_input(args.out, args.input)
         sim = io.read_tree(args.input)
-        card = cards.load_card(args.card, args.set) if args.card else fit.recorded_card(sim)
-        if args.set and not args.card:
-            base = copy.deepcopy(card)
-            cards._merge(base, cards.parse_set(args.set))
-            card = cards.validate(base)
+        card = cards.load_card(args.card, args.set) if args.card else cards.override(fit.recorded_card(sim), args.set)
     else:
         sim = None
         card = cards.load_card(args.card, args.set)
     seeds = parse_seeds(args.seeds) if args.seeds else None
-    grid = dict(parse_prior_option(p) for p in args.prior) if args.prior else None
+    grid = cards.parse_grids(args.prior, "--prior") if args.prior else None
     if args.workers is not None and args.workers < 1:
         raise SweepError("--workers must be at least 1")
     t0 = time.perf_counter()

@@ -168,7 +168,7 @@ def solve_map(tree: xr.DataTree, card: dict | None = None, *, progress: bool = F
     idx = solver.build_index(lay, data)
     prior = solver.prior_vectors(card, lay)
     theta_s, theta_g = initial_guess(lay, data)
-    t_df = card["model"]["student_t_df"] if card["model"]["likelihood"] == "student_t" else None
+    t_df = cards.likelihood_df(card)
     # Gaussian likelihood, normal/flat priors: the Gauss-Newton matrix is the Fisher matrix
     gaussian = t_df is None and not bool(np.any(np.isin(np.asarray(prior.kind_s), NON_GAUSSIAN_PRIORS))) \
         and not bool(np.any(np.isin(np.asarray(prior.kind_g), NON_GAUSSIAN_PRIORS)))

@@ -34,7 +34,7 @@ import xarray as xr
 from numpyro.distributions import constraints
 from numpyro.infer.util import log_density
 
-from diffastro_bayes import solver
+from diffastro_bayes import cards, solver
 from diffastro_bayes.plate import (
     Layout,
     PlateData,
@@ -106,10 +106,9 @@ class ElementPrior(dist.Distribution):
         return self.loc + self.scale * e
 
 
-def likelihood_df(card: dict) -> float | None:
-    """Student-t degrees of freedom of the likelihood, or None for the Gaussian one."""
-    m = card["model"]
-    return m["student_t_df"] if m["likelihood"] == "student_t" else None
+likelihood_df = cards.likelihood_df
+"""Student-t degrees of freedom of the likelihood, or None for the Gaussian one
+(:func:`cards.likelihood_df`, re-exported: the one expression, a card question)."""
 
 
 def _obs_dist(pred, sigma, t_df):
@@ -173,7 +172,7 @@ def plate_model(data: PlateData, lay: Layout, card: dict, obs: bool = True):
     obs : bool
         Condition on the observed ``eta``, ``zeta`` (False: prior predictive).
     """
-    _model(data, lay, solver.prior_vectors(card, lay), likelihood_df(card), obs)
+    _model(data, lay, solver.prior_vectors(card, lay), cards.likelihood_df(card), obs)
 
 
 def log_joint(theta_s, theta_g, data: PlateData, lay: Layout, card: dict):

@@ -30,7 +30,6 @@ simulation-based calibration behind ``diffastro sbc``.
 
 from __future__ import annotations
 
-import copy
 import functools
 import time
 import warnings
@@ -429,9 +428,7 @@ def fit_nuts(sim_tree: xr.DataTree, card: dict, *, chains=None, warmup=None, dra
         raise errors.CardError(f"unknown NUTS preconditioner {pre!r} (whitened, dense_mass or plain)")
     run_card = card
     if pre == "plain":
-        run_card = copy.deepcopy(card)
-        run_card["gauge"]["mode"] = "prior"
-        cards.validate(run_card)
+        run_card = cards.override(card, {"gauge.mode": "prior"})
     t0 = time.perf_counter()
     res = fit.solve_map(sim_tree, run_card, progress=progress)
     t_map = time.perf_counter() - t0

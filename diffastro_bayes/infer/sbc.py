@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 
 import jax.numpy as jnp
 import numpy as np
@@ -10,7 +9,7 @@ import xarray as xr
 
 from diffastro_bayes import cards, errors, solver
 from diffastro_bayes.errors import SBCError
-from diffastro_bayes.infer import fit, model
+from diffastro_bayes.infer import fit
 from diffastro_bayes.infer.nuts import (
     constraint_matrix,
     flat_params,
@@ -22,10 +21,12 @@ from diffastro_bayes.plate import predict, unpack
 
 # --- simulation-based calibration ---------------------------------------------------------------
 
-SBC_SCENARIO = {"scan": {"n_transits": 4, "n_columns": 4}, "scenario": {"gmag_max": 14.0}}
-"""The small scenario ``diffastro sbc`` uses when no card is given: the full linear model
-with calibration, 4 transits x 4 columns (16 frames), G < 14 (~95 stars, ~760
-parameters, 70 gauge constraints)."""
+SBC_SCENARIO = {"scan": {"n_transits": 4, "n_columns": 4}, "scenario": {"gmag_max": 14.0},
+                "priors": {"pm": {"scale": 47.0}}}
+"""The small scenario ``diffastro sbc`` uses when no card is given: the default card (the
+full linear model with calibration) at 4 transits x 4 columns (16 frames), G < 14 (~95
+stars, ~760 parameters), with the population proper-motion prior of the paper's cards
+(47 mas/yr per component) that SBC draws its truths from."""
 
 
 def _draw_prior(rng, kind, loc, scale, df, base):
@@ -38,10 +39,7 @@ def _draw_prior(rng, kind, loc, scale, df, base):
 
 def sbc_card(overrides=None) -> dict:
     """The small SBC scenario (:data:`SBC_SCENARIO`) with ``--set``-style overrides."""
-    card = cards.card_from_dict(copy.deepcopy(SBC_SCENARIO))
-    if overrides:
-        cards._merge(card, cards.parse_set(overrides))
-    return cards.validate(card)
+    return cards.override(cards.default_card(SBC_SCENARIO), overrides)
 
 
 def draw_truth(rng, res: fit.MapResult, base: np.ndarray, keep: np.ndarray | None = None) -> np.ndarray:
@@ -151,7 +149,7 @@ def run_sbc(card: dict, n_sims: int = 100, *, seed: int = 0, method: str = "nuts
     params = sbc_parameters(res0, np.asarray(geo["constant_data"]["gmag"].values))
     idx = np.array([i for _, i in params])
     rng = np.random.default_rng(seed + 1)
-    t_df = model.likelihood_df(card)
+    t_df = cards.likelihood_df(card)
     sampler = get_sampler(lay, card, "whitened", 1, warmup, n_ranks * thin) if method == "nuts" else None
     ranks, skipped = [], 0
     keep = vague_elements(res0)

@@ -310,7 +310,7 @@ def _paper_md(findings, runs, written, quick, seed, overrides, forecast_fig) -> 
     size = ("**quick** (reduced: " + ", ".join(f"{k}.{kk}={vv}" for k, v in overrides.items() for kk, vv in v.items())
             + ")") if quick else "full size (" + ", ".join(
                 f"{k}.{kk}={vv}" for k, v in overrides.items() for kk, vv in v.items()) + ")"
-    parts = [f"# Abbas et al. (2017) reproduced with diffastro_bayes\n",
+    parts = ["# Abbas et al. (2017) reproduced with diffastro_bayes\n",
              f"Produced by `diffastro paper{' --quick' if quick else ''} --seed {seed}`; {size}. "
              "MAP + Laplace fits of the shipped cards; stabilities |std(residual) − σ| in µas per G bin, "
              "Poisson errors std/√n_stars.\n",

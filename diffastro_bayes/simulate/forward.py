@@ -307,7 +307,8 @@ def _affine_fit(x, y, tx, ty, wx, wy, quadratic=False):
 
 
 def simulate(card: dict | None = None, seed: int = 0, *, progress: bool = False) -> xr.DataTree:
-    """Simulate the observations of a card; returns the simulation DataTree.
+    """Simulate the observations of a card (``None``: the default card, ``default.toml``);
+    returns the simulation DataTree.
 
     Groups: ``observed_data`` (eta, zeta on obs), ``constant_data`` (labels, times,
     mu, sigmas on obs; catalogue on source; frame layout on frame), ``truth`` (every
@@ -315,7 +316,7 @@ def simulate(card: dict | None = None, seed: int = 0, *, progress: bool = False)
     (size of each effect per observation).  Root attributes record the card (TOML),
     the seed and the package version.
     """
-    card = cards.card_from_dict({}) if card is None else card
+    card = cards.default_card() if card is None else card
     ss = np.random.SeedSequence(int(seed))
     rng_cat, rng_cal, rng_noise = (np.random.default_rng(s) for s in ss.spawn(3))
     law = scanning.build_scan(card)
@@ -435,7 +436,7 @@ def _var(dims, data, units, **attrs):
 
 def _build_tree(card, seed, law, cat, out, frame, source, row_i, eta_obs, zeta_obs, mu_obs,
                 sig_al, sig_ac, effects, plx_factor, truth, outlier, zeta_ref):
-    n_rows, n_cols = len(card["instrument"]["ccd_rows"]), card["scan"]["n_columns"]
+    n_cols = card["scan"]["n_columns"]
     cal_coords = {"fov": FOV_LABELS, "ccd_row": np.asarray(card["instrument"]["ccd_rows"]),
                   "ccd_col": np.arange(1, n_cols + 1), "degree": np.arange(3)}
     obs_coord = {"obs": np.arange(len(frame))}

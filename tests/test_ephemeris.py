@@ -33,7 +33,7 @@ def test_state_at_epsl_start(state):
     assert all(np.shape(x) == (3,) and np.asarray(x).dtype == np.float64 for x in state)
     assert L2_HILL_FACTOR == pytest.approx(0.01004, abs=1e-5)
     assert norm(state.velocity) * C_M_S / 1e3 == pytest.approx(29.6, abs=0.2)
-    # Sun-EMB 1.0157 au (PHYSICS.md sec. 4), times (1 + h)
+    # Sun-EMB 1.0157 au (docs/physics.md sec. 4), times (1 + h)
     assert norm(state.sun_to_gaia) == pytest.approx(1.0157 * (1 + L2_HILL_FACTOR), abs=1e-4)
     assert norm(state.sun_to_gaia) == pytest.approx(1.0157 * 1.01, rel=1e-3)
     sun_to_gaia = state.position - state.sun_position
@@ -86,7 +86,7 @@ def test_vectorised_over_times(state):
     one = gaia_state(jd[1, 1])
     for a, b in zip(one, s):
         np.testing.assert_array_equal(a, b[1, 1])
-    # within EPSL (28 days) |v| stays ~29.6-29.8 km/s (PHYSICS.md: 29.75 on Aug 22)
+    # within EPSL (28 days) |v| stays ~29.6-29.8 km/s (docs/physics.md: 29.75 on Aug 22)
     speed = norm(s.velocity[0]) * C_M_S / 1e3
     assert np.all((speed > 29.4) & (speed < 29.9))
     assert speed[2] == pytest.approx(29.75, abs=0.05)

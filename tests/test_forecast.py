@@ -6,7 +6,7 @@ import _small_fits
 import numpy as np
 import pytest
 
-from diffastro_bayes import cli
+from diffastro_bayes import cards, cli
 from diffastro_bayes.analysis import diagnostics, forecast
 
 
@@ -77,3 +77,33 @@ def test_forecast_text_and_cli_errors(small_forecast, tmp_path, capsys):
     assert cli.main(["forecast", "--sim", str(tmp_path / "missing.nc")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "missing.nc" in err[0]
+
+
+def test_counts_only_uses_the_gauge_analysis_count(tiny_sim, tiny_card):
+    """The rule-of-thumb counts use the number of constraints the gauge analysis chooses
+    (not a formula: 70 on the default card where the analysis finds 96)."""
+    from diffastro_bayes.analysis import forecast as fc
+    from diffastro_bayes.infer import fit
+
+    c = fc.counts_only(tiny_sim, tiny_card)
+    res = fit.solve_map(tiny_sim, tiny_card)
+    assert c["gauge_count"] == "analysis"
+    assert c["n_constraints"] == len(res.constraints.names) == res.gauge.n_null
+    assert c["n_free"] == res.layout.n_params - len(res.constraints.names)
+    prior = cards.override(tiny_card, {"gauge.mode": "prior"})
+    assert fc.counts_only(tiny_sim, prior)["n_constraints"] == 0
+
+
+def test_counts_only_on_the_default_card(default_sim, default_card):
+    """docs/gauge.md: 96 gauge constraints on the default card (seed 1), as the analysis finds."""
+    from diffastro_bayes import solver
+    from diffastro_bayes.infer import fit
+    from diffastro_bayes.solver import gauge
+
+    c = forecast.counts_only(default_sim, default_card)
+    lay, data, idx = fit.problem(default_sim, default_card)
+    theta_s, theta_g = fit.initial_guess(lay, data)
+    nm = solver.normal_at(lay, theta_s, theta_g, data, idx, solver.prior_vectors(default_card, lay),
+                          fisher=True, with_prior=False)
+    cons, analysis = gauge.analyse(lay, default_card, nm, np.asarray(theta_s[:, 0]), np.asarray(theta_s[:, 1]))
+    assert c["n_constraints"] == len(cons.names) == analysis.n_null == 96

@@ -20,6 +20,14 @@ import pytest
 NB_DIR = Path(__file__).resolve().parent.parent / "notebooks"
 ORDER = ["quickstart", "posterior_uncertainty", "prior_sensitivity"]  # the quickstart writes the shared simulation
 TIMEOUT_S = 600
+EXPECTED_TEXT = {
+    # what each notebook must print: its key results, not just "no error"
+    "quickstart": ["Gauss-Newton iterations", "std(residual / sigma): AL", "stability_uas",
+                   "measured vs forecast residual std [uas]:", "z mean"],
+    "posterior_uncertainty": ["MAP: ", " constraints", "nuts/laplace"],
+    "prior_sensitivity": ["groups in the fit file:", "log_likelihood", "stability |std - sigma| per G bin",
+                          "largest change of any stability value [uas]:"],
+}
 
 
 def _code(nb):
@@ -61,5 +69,12 @@ def test_notebook_executes(name, nb_env, tmp_path):
     client = nbclient.NotebookClient(nb, timeout=TIMEOUT_S, kernel_name="python3",
                                      resources={"metadata": {"path": str(tmp_path)}})
     client.execute()  # raises CellExecutionError with the failing cell's traceback
-    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.output_type == "error"]
-    assert not errors
+    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
+    text = "".join(o.get("text", "") if o.output_type == "stream" else o.get("data", {}).get("text/plain", "")
+                   for o in outputs if o.output_type in ("stream", "execute_result", "display_data"))
+    missing = [t for t in EXPECTED_TEXT[name] if t not in text]
+    assert not missing, f"{name} did not print {missing}"
+    # every plt.show() of the notebook drew a figure
+    n_shows = (NB_DIR / f"{name}.py").read_text().count("plt.show()")
+    images = [o for o in outputs if o.output_type == "display_data" and "image/png" in o.get("data", {})]
+    assert n_shows > 0 and len(images) >= n_shows, (name, n_shows, len(images))

@@ -183,3 +183,16 @@ def test_non_utf8_card_is_one_card_error(tmp_path):
     with pytest.raises(errors.CardError, match="not UTF-8") as info:
         cards.load_card(bad)
     assert "\n" not in str(info.value) and str(bad) in str(info.value)
+
+
+def test_cited_documents_exist():
+    """Every ``docs/*.md`` the package or the tests cite is in the repository."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    cited = {m for p in [*root.joinpath("diffastro_bayes").rglob("*.py"), *root.joinpath("tests").glob("*.py")]
+             for m in re.findall(r"docs/[\w.-]+\.md", p.read_text(encoding="utf-8"))}
+    assert "docs/physics.md" in cited
+    assert not [c for c in sorted(cited) if not (root / c).is_file()]
+    assert not [p for p in root.joinpath("diffastro_bayes").rglob("*.py") if "PHYSICS.md" in p.read_text()]

@@ -50,7 +50,7 @@ def test_effect_sizes_match_the_paper(default_sim):
     for comp in ("eta", "zeta"):
         m = _per_frame_mean(t, f"aberration_{comp}")
         assert 1 * MAS < np.ptp(m) < 30 * MAS
-    # solar deflection at the NEP: a few mas (paper ~2.5 mas from Gaia, PHYSICS.md ~4.0 mas at 90 deg)
+    # solar deflection at the NEP: a few mas (paper ~2.5 mas from Gaia, docs/physics.md ~4.0 mas at 90 deg)
     dfl = np.hypot(eff["deflection_eta"].values, eff["deflection_zeta"].values)
     assert 2 * MAS < dfl.min() and dfl.max() < 5 * MAS
     # its *differential* change over 24 h (star-to-star, after the field mean) is sub-micro-arcsecond

@@ -161,7 +161,7 @@ def test_cli_sweep(card, local, tmp_path, capsys):
 @pytest.mark.parametrize("argv,needle", [
     (["--seeds", "5:2"], "selects no seed"),
     (["--seeds", "a:b"], "--seeds expects"),
-    (["--prior", "model.likelihood=student_t"], "--prior expects priors."),
+    (["--prior", "model.likelihood=student_t"], "may only vary [priors] entries"),
     (["--prior", "priors.pm.scale=-3"], "priors.pm.scale must be positive"),
     (["--set", "scan.n_transits=0"], "scan.n_transits must be at least 1"),
 ])

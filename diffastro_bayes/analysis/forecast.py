@@ -33,7 +33,7 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
-from diffastro_bayes import cards, solver
+from diffastro_bayes import cards, errors, solver
 from diffastro_bayes.infer import fit
 from diffastro_bayes.physics import constants as C
 from diffastro_bayes.plate import data_from, layout_from, unpack
@@ -135,7 +135,7 @@ def _counts(lay, data, n_constraints) -> dict:
            "n_constraints": n_constraints, "n_free": lay.n_params - n_constraints}
     out["measurements_per_free_unknown"] = n_meas / max(out["n_free"], 1)
     if lay.calibration:
-        ccd = (np.asarray(data.fov) * lay.n_rows + np.asarray(data.row)) * lay.n_cols + np.asarray(data.col)
+        ccd = lay.ccd_index(data.fov, data.row, data.col)
         n_ccd = 2 * lay.n_rows * lay.n_cols
         obs_ccd = np.bincount(ccd, minlength=n_ccd)
         stars_ccd = np.array([len(np.unique(src[ccd == c])) for c in range(n_ccd)])
@@ -145,17 +145,35 @@ def _counts(lay, data, n_constraints) -> dict:
     return out
 
 
+def _start_gauge(lay, data, idx, card, prior):
+    """The gauge constraints the fit applies (:func:`gauge.analyse` on the data-only Fisher
+    matrix at the data-only start, as :func:`fit.solve_map` chooses them) and that start."""
+    theta_s, theta_g = fit.initial_guess(lay, data)
+    nm0 = fit.gauge_matrix(lay, solver.normal_at(lay, theta_s, theta_g, data, idx, prior, fisher=True,
+                                                 with_prior=False), theta_s, prior)
+    cons, _ = gauge.analyse(lay, card, nm0, np.asarray(theta_s[:, 0]), np.asarray(theta_s[:, 1]))
+    return cons, theta_s, theta_g
+
+
 def counts_only(tree: xr.DataTree, card: dict | None = None) -> dict:
-    """The rule-of-thumb counts without any linear algebra (works for under-determined cards;
-    ``n_constraints`` is then the number of gauge modes of a determined problem: 6 pm modes
-    and 2 x 2 x 8 per-column calibration modes)."""
+    """The rule-of-thumb counts (no covariance), also for under-determined cards.
+
+    ``n_constraints`` is the number of gauge constraints the fit applies, from the gauge
+    analysis (:func:`gauge.analyse`; 96 on the default card, see ``docs/gauge.md``); for a
+    card the data do not determine (no gauge analysis exists) it is the number of named
+    candidate constraints (:func:`gauge.candidate_rows`), an upper bound, and
+    ``gauge_count`` says which (``"analysis"`` or ``"candidates"``)."""
     card = card if card is not None else fit.recorded_card(tree)
-    lay = layout_from(tree, card)
-    data = data_from(tree)
-    k = (6 if lay.pm else 0) + (2 * 2 * 2 * lay.n_cols if lay.calibration else 0)
-    if card["gauge"]["mode"] != "constraints":
-        k = 0
-    return _counts(lay, data, k)
+    try:
+        lay, data, idx = fit.problem(tree, card)
+        cons, _, _ = _start_gauge(lay, data, idx, card, solver.prior_vectors(card, lay))
+        k, how = len(cons.names), "analysis"
+    except errors.UnderdeterminedError:
+        lay, data = layout_from(tree, card), data_from(tree)
+        zeros = np.zeros(lay.n_src)
+        k = len(gauge.candidate_rows(lay, zeros, zeros)[0]) if card["gauge"]["mode"] == "constraints" else 0
+        how = "candidates"
+    return {**_counts(lay, data, k), "gauge_count": how}
 
 
 def forecast(tree: xr.DataTree, card: dict | None = None) -> Forecast:
@@ -165,14 +183,9 @@ def forecast(tree: xr.DataTree, card: dict | None = None) -> Forecast:
     the observed angles; nothing else about the data enters).  Raises
     :class:`errors.UnderdeterminedError` as the fit would."""
     card = card if card is not None else fit.recorded_card(tree)
-    lay = layout_from(tree, card)
-    data = data_from(tree)
-    fit.check_determined(lay, data, np.asarray(tree["constant_data"]["source_id"].values))
-    idx = solver.build_index(lay, data)
+    lay, data, idx = fit.problem(tree, card)
     prior = solver.prior_vectors(card, lay)
-    theta_s, theta_g = fit.initial_guess(lay, data)
-    nm0 = solver.normal_at(lay, theta_s, theta_g, data, idx, prior, fisher=True, with_prior=False)
-    cons, _ = gauge.analyse(lay, card, nm0, np.asarray(theta_s[:, 0]), np.asarray(theta_s[:, 1]))
+    cons, theta_s, theta_g = _start_gauge(lay, data, idx, card, prior)
     t_df = cards.likelihood_df(card)
     nm = solver.normal_at(lay, theta_s, theta_g, data, idx, prior, t_df=t_df, fisher=True, with_prior=True)
     fac, _ = solver.factorize(nm, cons.arrays())

@@ -50,7 +50,7 @@ from diffastro_bayes import __version__, cards, io, simulate, solver
 from diffastro_bayes.errors import SweepError
 from diffastro_bayes.infer import fit
 from diffastro_bayes.physics import constants as C
-from diffastro_bayes.plate import PlateData, data_from, layout_from, unpack
+from diffastro_bayes.plate import PlateData, unpack
 from diffastro_bayes.solver import gauge
 
 DEFAULT_BATCH = 8
@@ -127,30 +127,12 @@ def noise_realisation(sim: xr.DataTree, card: dict, seed: int) -> tuple[np.ndarr
     clean_eta = np.asarray(od["eta"].values) - np.asarray(eff["noise_eta"].values)
     clean_zeta = np.asarray(od["zeta"].values) - np.asarray(eff["noise_zeta"].values)
     sig_al, sig_ac = np.asarray(cd["sigma_eta"].values), np.asarray(cd["sigma_zeta"].values)
-    n_obs = clean_eta.size
     rng = np.random.default_rng(np.random.SeedSequence(int(seed)).spawn(3)[2])
-    if card["effects"]["noise"]:
-        n_eta, n_zeta = rng.normal(size=n_obs) * sig_al, rng.normal(size=n_obs) * sig_ac
-    else:
-        n_eta, n_zeta = np.zeros(n_obs), np.zeros(n_obs)
-    frac = card["truth"]["outlier_fraction"]
-    if frac > 0:
-        outlier = np.zeros(n_obs, bool)
-        outlier[rng.choice(n_obs, size=int(round(frac * n_obs)), replace=False)] = True
-        k = card["truth"]["outlier_sigma"]
-        n_eta = np.where(outlier, k * sig_al * rng.choice([-1.0, 1.0], n_obs), n_eta)
-        n_zeta = np.where(outlier, k * sig_ac * rng.choice([-1.0, 1.0], n_obs), n_zeta)
+    n_eta, n_zeta, _ = simulate.draw_noise(rng, sig_al, sig_ac, card)
     return clean_eta + n_eta, clean_zeta + n_zeta
 
 
-def with_observations(sim: xr.DataTree, eta, zeta) -> xr.DataTree:
-    """A copy of ``sim`` whose ``observed_data`` holds ``eta``, ``zeta`` (for checks with
-    :func:`fit.solve_map`)."""
-    d = {k: v.copy() for k, v in sim.to_dict().items()}
-    od = d["/observed_data"]
-    od["eta"] = od["eta"].copy(data=np.asarray(eta))
-    od["zeta"] = od["zeta"].copy(data=np.asarray(zeta))
-    return xr.DataTree.from_dict(d)
+with_observations = io.with_observations  # (kept for callers of this module's name)
 
 
 # --- the batched solver ----------------------------------------------------------------------
@@ -266,10 +248,7 @@ def sweep_map(card: dict | None = None, seeds=None, prior_grid=None, client=None
         base_seed = int(sim.attrs.get("seed", -1))
     io.validate_observations(sim, "sweep base")
 
-    lay = layout_from(sim, card)
-    data = data_from(sim)
-    fit.check_determined(lay, data, np.asarray(sim["constant_data"]["source_id"].values))
-    idx = solver.build_index(lay, data)
+    lay, data, idx = fit.problem(sim, card)
     t_df = cards.likelihood_df(card)
     priors = [solver.prior_vectors(c, lay) for c in member_cards]
 
@@ -371,7 +350,7 @@ def _sweep_tree(sim, card, lay, cons, members, seed_list, settings, out, base_se
     point = fit.params_dataset({k: np.asarray(v) for k, v in params.items()}, lay, coords, ("sweep",))
     sd = fit.params_dataset(sds, lay, coords, ("sweep",))
     point, sd = point.assign_coords(sweep_coord), sd.assign_coords(sweep_coord)
-    gauge_desc = "; ".join(cons.names) if cons.names else "none (prior-only regularisation)"
+    gauge_desc = gauge.description(cons)
     varies = ("noise seeds (catalogue, calibration and observation layout fixed by the base observations)"
               if seeds_given(seed_list) else "nothing but the priors (the base observations as they are)")
     if any(settings):

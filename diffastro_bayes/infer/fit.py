@@ -18,6 +18,7 @@ import xarray as xr
 
 from diffastro_bayes import __version__, cards, errors, solver
 from diffastro_bayes.physics import constants as C
+from diffastro_bayes.io.trees import PLATE_COEFFS, QUAD_COEFFS
 from diffastro_bayes.physics.geometry import to_tangent
 from diffastro_bayes.plate import (
     Layout,
@@ -31,8 +32,6 @@ from diffastro_bayes.plate import (
 )
 from diffastro_bayes.solver import gauge
 
-PLATE_COEFFS = ["a", "b", "c", "d", "e", "f"]
-QUAD_COEFFS = ["eta_xx", "eta_xy", "eta_yy", "zeta_xx", "zeta_xy", "zeta_yy"]
 UNITS = {"eta0": "rad", "zeta0": "rad", "pm_eta": "rad/d", "pm_zeta": "rad/d", "parallax": "rad",
          "plate": "1 (a, b, d, e); rad (c, f)", "plate_quad": "1/rad", "cal_al": "rad", "cal_ac": "rad"}
 
@@ -97,7 +96,7 @@ def check_determined(lay: Layout, data: PlateData, source_id=None) -> None:
             f"plate block under-determined: frame {k} has {stars_per_frame[k]} stars, its "
             f"{lay.n_plate_coef} plate constants need at least {need_f}")
     if lay.calibration:
-        ccd = (np.asarray(data.fov) * lay.n_rows + np.asarray(data.row)) * lay.n_cols + np.asarray(data.col)
+        ccd = lay.ccd_index(data.fov, data.row, data.col)
         n_ccd = np.bincount(ccd, minlength=2 * lay.n_rows * lay.n_cols)
         # 3 coefficients per CCD and direction, from distinct stars spread over the CCD
         stars_ccd = np.array([len(np.unique(src[ccd == c])) for c in range(len(n_ccd))])
@@ -158,14 +157,31 @@ the steps are this small (typically one more: the second step moves ~0.01 uas), 
 chord steps, refactorising wherever a chord step fails to contract by 10."""
 
 
+def gauge_matrix(lay: Layout, nm_lik, theta_s, prior):
+    """The normal equations the gauge analysis reads: the likelihood's (at the data-only
+    start), plus the parallax prior's curvature when parallaxes are fitted (within a day
+    parallax is degenerate with proper motion star by star: it is regularised by its prior,
+    not by a gauge constraint, docs/gauge.md)."""
+    if not lay.parallax:
+        return nm_lik
+    _, _, curv, _ = solver.prior_terms(theta_s, prior.kind_s, prior.loc_s, prior.scale_s, prior.df_s)
+    curv = curv.at[:, : lay.ns - 1].set(0.0)
+    return nm_lik._replace(D=nm_lik.D + curv[:, :, None] * jnp.eye(lay.ns)[None])
+
+
+def problem(tree: xr.DataTree, card: dict):
+    """The plate problem of an observation tree under a card: (layout, data, index), after
+    :func:`check_determined` (an :class:`errors.UnderdeterminedError` if it is not)."""
+    lay = layout_from(tree, card)
+    data = data_from(tree)
+    check_determined(lay, data, np.asarray(tree["constant_data"]["source_id"].values))
+    return lay, data, solver.build_index(lay, data)
+
+
 def solve_map(tree: xr.DataTree, card: dict | None = None, *, progress: bool = False) -> MapResult:
     """MAP of the plate model and its Laplace covariance, for an observation DataTree."""
     card = card if card is not None else recorded_card(tree)
-    lay = layout_from(tree, card)
-    data = data_from(tree)
-    source_id = np.asarray(tree["constant_data"]["source_id"].values)
-    check_determined(lay, data, source_id)
-    idx = solver.build_index(lay, data)
+    lay, data, idx = problem(tree, card)
     prior = solver.prior_vectors(card, lay)
     theta_s, theta_g = initial_guess(lay, data)
     t_df = cards.likelihood_df(card)
@@ -174,14 +190,7 @@ def solve_map(tree: xr.DataTree, card: dict | None = None, *, progress: bool = F
         and not bool(np.any(np.isin(np.asarray(prior.kind_g), NON_GAUSSIAN_PRIORS)))
     r, Js, Jg = solver.linearize(lay, theta_s, theta_g, data, idx)
     nm_lik = solver.assemble_jit(lay, r, Js, Jg, idx, jnp.ones_like(r))
-    nm0 = nm_lik
-    if lay.parallax:
-        # within a day parallax is degenerate with proper motion star by star: it is
-        # regularised by its prior, not by a gauge constraint (docs/gauge.md)
-        _, _, curv, _ = solver.prior_terms(theta_s, prior.kind_s, prior.loc_s, prior.scale_s, prior.df_s)
-        curv = curv.at[:, : lay.ns - 1].set(0.0)
-        nm0 = nm0._replace(D=nm0.D + curv[:, :, None] * jnp.eye(lay.ns)[None])
-    red0 = solver.reduce_stars(nm0)
+    red0 = solver.reduce_stars(gauge_matrix(lay, nm_lik, theta_s, prior))
     if gaussian:  # the first step's reduction, dispatched now: XLA computes it while the gauge analysis runs
         nm = solver.add_prior(nm_lik, theta_s, theta_g, prior, fisher=False)
         red_post = solver.reduce_stars(nm)
@@ -380,7 +389,7 @@ def fit_tree(tree: xr.DataTree, res: MapResult, *, n_draws: int | None = None, s
     n_draws = n_draws or res.card["solver"]["n_draws"]
     draws = laplace_draws(res, n_draws, seed)
     post = params_dataset({k: np.asarray(v)[None] for k, v in draws.items()}, lay, coords, ("chain", "draw"))
-    gauge_desc = "; ".join(res.constraints.names) if res.constraints.names else "none (prior-only regularisation)"
+    gauge_desc = gauge.description(res.constraints)
     attrs = {"method": "map", "inference_library": "diffastro_bayes structured Gauss-Newton + Laplace",
              "gauge_mode": res.card["gauge"]["mode"], "gauge_constraints": gauge_desc,
              "n_iter": res.n_iter, "converged": int(res.converged), "last_step_uas": res.last_step_uas,

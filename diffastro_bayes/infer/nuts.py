@@ -46,6 +46,7 @@ from numpyro.infer.util import potential_energy
 from diffastro_bayes import __version__, cards, errors, solver
 from diffastro_bayes.infer import fit, model
 from diffastro_bayes.plate import Layout, residuals, unpack
+from diffastro_bayes.solver import gauge
 
 LOGLIK_DRAWS = model.LOGLIK_DRAWS
 """Draws (over all chains) with a pointwise ``log_likelihood`` in the fit files."""
@@ -446,7 +447,7 @@ def _tree(sim_tree, res, card, post_p, extra, times, pre, chains, warmup, draws,
     coords = fit._coords(sim_tree, lay)
     post = fit.params_dataset(post_p, lay, coords, ("chain", "draw"))
     stats = _sample_stats(extra)
-    gauge_desc = "; ".join(res.constraints.names) if res.constraints.names else "none (prior-only regularisation)"
+    gauge_desc = gauge.description(res.constraints)
     attrs = {"method": "nuts", "inference_library": f"numpyro {numpyro.__version__} NUTS", "preconditioner": pre,
              "chains": chains, "warmup": warmup, "draws": draws, "chain_method": method,
              "gauge_mode": card["gauge"]["mode"], "gauge_constraints": gauge_desc,

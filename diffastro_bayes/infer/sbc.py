@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import xarray as xr
 
-from diffastro_bayes import cards, errors, solver
+from diffastro_bayes import cards, errors, io, solver
 from diffastro_bayes.errors import SBCError
 from diffastro_bayes.infer import fit
 from diffastro_bayes.infer.nuts import (
@@ -97,17 +97,9 @@ def sbc_parameters(res: fit.MapResult, gmag) -> list[tuple[str, int]]:
         R, Cc = lay.n_rows, lay.n_cols
         for d, name in enumerate(("cal_al", "cal_ac")):
             for fov, r, col, deg in ((0, 0, 0, 0), (1, R // 2, Cc // 2, 1), (0, R - 1, Cc - 1, 2)):
-                i = lay.n_plate + d * lay.n_cal_one + ((fov * R + r) * Cc + col) * 3 + deg
+                i = int(lay.cal_index(d, fov, r, col, deg))
                 out.append((f"{name}[fov={fov}, row={r}, col={col}, deg={deg}]", n_s + i))
     return out
-
-
-def _with_observations(geo: xr.DataTree, eta, zeta) -> xr.DataTree:
-    od = geo["observed_data"].to_dataset().copy()
-    od["eta"] = od["eta"].copy(data=np.asarray(eta))
-    od["zeta"] = od["zeta"].copy(data=np.asarray(zeta))
-    return xr.DataTree.from_dict({"/": xr.Dataset(attrs=dict(geo.attrs)), "observed_data": od,
-                                  "constant_data": geo["constant_data"].to_dataset()})
 
 
 def run_sbc(card: dict, n_sims: int = 100, *, seed: int = 0, method: str = "nuts", warmup: int = 100,
@@ -158,7 +150,7 @@ def run_sbc(card: dict, n_sims: int = 100, *, seed: int = 0, method: str = "nuts
         pe, pz = (np.asarray(a) for a in predict(unpack(lay, *split_theta(lay, jnp.asarray(theta))), res0.data))
         se, sz = np.asarray(res0.data.sigma_eta), np.asarray(res0.data.sigma_zeta)
         noise = (lambda n: rng.normal(size=n)) if t_df is None else (lambda n: rng.standard_t(t_df, size=n))
-        tree = _with_observations(geo, pe + se * noise(len(pe)), pz + sz * noise(len(pz)))
+        tree = io.with_observations(geo, pe + se * noise(len(pe)), pz + sz * noise(len(pz)))
         try:
             res = fit.solve_map(tree, card)
         except errors.UnderdeterminedError:

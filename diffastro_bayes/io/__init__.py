@@ -19,8 +19,11 @@ from .trees import (  # noqa: F401
     MAX_FRAME_OFFSET,
     MAX_SIGMA,
     OBS_VARS,
+    PLATE_COEFFS,
+    QUAD_COEFFS,
     read_tree,
     validate_observations,
+    with_observations,
     write_tree,
 )
 from .catalogue import (  # noqa: F401

@@ -181,3 +181,24 @@ def _check_var(ds, var, unit, name, group):
         raise FileFormatError(f"{name}: {group}/{var} must be numeric, has dtype {v.dtype}")
     if v.dtype.kind == "f" and not np.all(np.isfinite(v)):
         raise FileFormatError(f"{name}: {group}/{var} has {int(np.sum(~np.isfinite(v)))} NaN or infinite values")
+
+
+# --- names and operations shared by the simulator and the fits ---------------------------------------
+
+PLATE_COEFFS = ["a", "b", "c", "d", "e", "f"]
+"""Coordinate ``plate_coeff`` of the plate constants (Eq. 6), in simulation and fit files."""
+QUAD_COEFFS = ["eta_xx", "eta_xy", "eta_yy", "zeta_xx", "zeta_xy", "zeta_yy"]
+"""Coordinate ``quad_coeff`` of the quadratic plate terms (Eq. 5)."""
+
+
+def with_observations(tree: xr.DataTree, eta, zeta) -> xr.DataTree:
+    """An observation tree with ``tree``'s root attributes and ``constant_data`` and
+    ``observed_data`` holding ``eta``, ``zeta`` [rad] on the same observations.
+
+    Every other group is left out: a ``truth`` (and its ``effects``) or a fit's groups
+    describe the original observations, not these."""
+    od = tree["observed_data"].to_dataset().copy()
+    od["eta"] = od["eta"].copy(data=np.asarray(eta, dtype=float))
+    od["zeta"] = od["zeta"].copy(data=np.asarray(zeta, dtype=float))
+    return xr.DataTree.from_dict({"/": xr.Dataset(attrs=dict(tree.attrs)), "observed_data": od,
+                                  "constant_data": tree["constant_data"].to_dataset()})

@@ -22,7 +22,7 @@ from the solid angle by ~1e-5 relative) and positions are drawn uniformly in the
 tangent plane (the sky density then varies as cos^3 of the distance from the centre:
 again ~1e-5 for fields of a degree).
 
-Magnitude-count law (``../shared/PHYSICS.md`` sec. 7)
+Magnitude-count law (``docs/physics.md`` sec. 7)
 -----------------------------------------------------
 The cumulative count per deg^2, N(<G), is piecewise log-linear in G::
 
@@ -67,7 +67,7 @@ __all__ = [
     "PAPER_DENSITY_G13_PER_DEG2",
 ]
 
-# --- magnitude-count law [PHYSICS.md sec. 7] ----------------------------------------
+# --- magnitude-count law [docs/physics.md sec. 7] ----------------------------------------
 G_PIVOT = 13.0  # mag: normalisation magnitude (paper: 37 stars with G < 13)
 SLOPE_BRIGHT = 0.39  # dex/mag, d log10 N(<G) / dG for G <= 13 (G 10..13, D)
 SLOPE_FAINT = 0.30  # dex/mag for G > 13 (G 13..16, UNVERIFIED extrapolation)

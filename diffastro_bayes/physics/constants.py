@@ -2,7 +2,7 @@
 
 Internal units are used everywhere inside jitted code: angles in radians,
 times in days (TCB) since the scenario's reference epoch, distances in au,
-velocities as v/c, proper motions in rad/day.  See ``../shared/PHYSICS.md``.
+velocities as v/c, proper motions in rad/day.  See ``docs/physics.md``.
 """
 
 from __future__ import annotations
@@ -33,10 +33,18 @@ SUN_EMB_MASS_RATIO = 328900.56
 # EMB = Earth + (r_Moon - r_Earth) / (1 + EARTH_MOON_MASS_RATIO)
 EARTH_MOON_MASS_RATIO = 81.30057
 
-# --- ecliptic (IAU 2006 obliquity at J2000, 84381.406"; PHYSICS.md uses 84381.448") -
-OBLIQUITY_RAD = 84381.448 * AS2RAD  # 23d26'21.448"  [PHYSICS.md sec. 2]
+# --- ecliptic [docs/physics.md sec. 2] --------------------------------------------
+# The package's ecliptic is the ICRS rotated about its x axis by the IAU 1976 mean
+# obliquity of J2000, 84381.448" (Lieske et al. 1977; erfa.obl80 at J2000), the
+# convention of the Hipparcos catalogue (ESA 1997, Vol. 1, sec. 1.5.3) and of GaiaLab:
+# astropy's CustomBarycentricEcliptic(obliquity=84381.448 arcsec), to < 1 uas
+# (tests/test_scanning.py).  It is not astropy's BarycentricMeanEcliptic (IAU 2006
+# obliquity, 84381.406", on the J2000 mean equator and equinox, i.e. with the ICRS frame
+# bias): the poles of the two are 41.0 mas apart, which moves only where the scanning law
+# points and no differential quantity.
+OBLIQUITY_RAD = 84381.448 * AS2RAD  # 23d26'21.448"
 
-# --- Gaia instrument [PHYSICS.md sec. 1] ------------------------------------------
+# --- Gaia instrument [docs/physics.md sec. 1] ------------------------------------------
 BASIC_ANGLE_RAD = 106.5 * DEG2RAD
 SCAN_RATE_GPDB_AS_S = 59.9641857803  # inertial spin rate, arcsec/s [GPDB]
 SCAN_RATE_PAPER_AS_S = 59.9605  # as quoted by Abbas et al. (2017)
@@ -49,6 +57,6 @@ PIXEL_AC_RAD = 176.798 * MAS2RAD
 MU_MIN = 13.5  # AC pixel coordinate range [DR2-3.3.6]
 MU_MAX = 1979.5
 MU_SPAN = 1966.0
-CCD_ROW_GAP_AS = 9.0  # gap between CCD rows, arcsec (D, PHYSICS.md)
+CCD_ROW_GAP_AS = 9.0  # gap between CCD rows, arcsec (D, docs/physics.md)
 N_CCD_ROWS = 7
 N_AF_COLUMNS = 9

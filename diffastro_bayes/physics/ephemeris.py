@@ -1,7 +1,7 @@
 """Gaia's barycentric state from astropy's builtin ephemeris (edge code, numpy).
 
 Gaia is placed at the Sun-Earth/Moon L2 point in the Hill approximation
-(``../shared/PHYSICS.md`` sec. 4): with ``h = (mu/3)^(1/3)``,
+(``docs/physics.md`` sec. 4): with ``h = (mu/3)^(1/3)``,
 ``mu = 1/SUN_EMB_MASS_RATIO``,
 
     r_G = r_sun + (1 + h)(r_EMB - r_sun),   v_G = v_sun + (1 + h)(v_EMB - v_sun),

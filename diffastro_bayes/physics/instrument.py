@@ -1,6 +1,6 @@
 """Gaia-like focal-plane geometry and the per-CCD noise model.
 
-Geometry (``../shared/PHYSICS.md`` sec. 1 and 6):
+Geometry (``docs/physics.md`` sec. 1 and 6):
 
 * AF CCD columns ``n = 0..8`` (AF1..AF9) sit at nominal along-scan field angles
   ``eta_n = -(n - 4) * pitch``: AF5 (``n = 4``) is at ``eta = 0`` and images move

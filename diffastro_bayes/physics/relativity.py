@@ -2,7 +2,7 @@
 
 Chain (ERFA): coordinate direction --``sun_deflection``--> natural direction
 --``aberration``--> proper direction.  These are faithful ports of ERFA's
-``ab.c``, ``ld.c`` and ``ldsun.c`` (see ``../shared/PHYSICS.md`` sec. 3): pure
+``ab.c``, ``ld.c`` and ``ldsun.c`` (see ``docs/physics.md`` sec. 3): pure
 ``jax.numpy``, jittable, differentiable, and broadcasting over leading axes
 (vectors have a trailing axis of length 3, scalars are ``(...)``).
 All arithmetic is float64 (the package enables ``jax_enable_x64`` on import).

@@ -1,6 +1,6 @@
 """Ecliptic Pole Scanning Law (EPSL): attitude versus time and the frame epochs.
 
-Attitude (``../shared/PHYSICS.md`` sec. 2, Lindegren SAG-LL-35 as coded in GaiaLab)::
+Attitude (``docs/physics.md`` sec. 2, Lindegren SAG-LL-35 as coded in GaiaLab)::
 
     A(t) = Rx(eps) Rz(lambda_s) Rx(nu - pi/2) Ry(pi/2 - xi) Rz(Omega)
 
@@ -61,7 +61,18 @@ def nominal_sun_longitude(d):
 
 
 NEP_ICRS = np.array([0.0, -np.sin(C.OBLIQUITY_RAD), np.cos(C.OBLIQUITY_RAD)])
-"""Unit vector of the North Ecliptic Pole (RA 18h, Dec 90 deg - eps) in ICRS."""
+"""Unit vector of the North Ecliptic Pole (RA 18h, Dec 90 deg - eps) in ICRS (the
+package's ecliptic: see :data:`constants.OBLIQUITY_RAD`)."""
+
+
+def ecliptic_lonlat(ra, dec):
+    """Ecliptic longitude in [0, 2 pi) and latitude [rad] of ICRS ``ra``, ``dec`` [rad], in
+    the package's ecliptic (the ICRS rotated about x by :data:`constants.OBLIQUITY_RAD`)."""
+    ra, dec = np.asarray(ra, float), np.asarray(dec, float)
+    x, y, z = np.cos(dec) * np.cos(ra), np.cos(dec) * np.sin(ra), np.sin(dec)
+    ce, se = np.cos(C.OBLIQUITY_RAD), np.sin(C.OBLIQUITY_RAD)
+    ye, ze = ce * y + se * z, -se * y + ce * z
+    return np.mod(np.arctan2(ye, x), 2 * np.pi), np.arctan2(ze, np.hypot(x, ye))
 
 
 @dataclass(frozen=True)

@@ -85,6 +85,16 @@ class Layout(NamedTuple):
     def n_params(self) -> int:
         return self.n_src * self.ns + self.n_global
 
+    def ccd_index(self, fov, row, col):
+        """Flat CCD index ``(fov * n_rows + row) * n_cols + col`` (0-based row and column;
+        scalars or integer arrays), the order of the calibration cells."""
+        return (np.asarray(fov) * self.n_rows + np.asarray(row)) * self.n_cols + np.asarray(col)
+
+    def cal_index(self, direction: int, fov, row, col, degree=0):
+        """Index in ``theta_g`` of calibration coefficient ``degree`` of a CCD, ``direction``
+        0 (AL) or 1 (AC)."""
+        return self.n_plate + direction * self.n_cal_one + 3 * self.ccd_index(fov, row, col) + degree
+
     def star_names(self) -> list[str]:
         return ["eta0", "zeta0"] + (["pm_eta", "pm_zeta"] if self.pm else []) + (["parallax"] if self.parallax else [])
 

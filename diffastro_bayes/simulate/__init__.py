@@ -12,6 +12,7 @@ from .forward import (  # noqa: F401
     QUAD_COEFFS,
     Stars,
     draw_calibration,
+    draw_noise,
     field_rotation_rate,
     field_window,
     frame_geometry,

@@ -3,7 +3,7 @@
 For every (star, frame) pair the forward model finds the time at which the star's
 proper direction crosses the (calibrated) fiducial line of the frame's CCD column,
 by Newton iteration on ``eta(t) = eta_n + C_AL(mu)`` (``d eta/dt = -omega``), and
-returns what the analyst measures (``../shared/PHYSICS.md`` sec. 2 and 6):
+returns what the analyst measures (``docs/physics.md`` sec. 2 and 6):
 
 * AL: ``eta_obs = eta_n + omega (t_obs - t_frame)``, the transit time turned into
   an along-scan field angle at the frame epoch (the NEP's crossing, as in the paper);
@@ -33,6 +33,7 @@ import xarray as xr
 from diffastro_bayes import __version__, cards
 from diffastro_bayes.errors import SimulationError
 from diffastro_bayes.io.catalogue import load_catalogue
+from diffastro_bayes.io.trees import PLATE_COEFFS, QUAD_COEFFS
 from diffastro_bayes.physics import constants as C
 from diffastro_bayes.physics import ephemeris, instrument, relativity, scanning
 from diffastro_bayes.physics.catalogue import (
@@ -43,8 +44,6 @@ from diffastro_bayes.physics.catalogue import (
 from diffastro_bayes.physics.geometry import rotate, to_tangent
 
 FOV_LABELS = ["preceding", "following"]
-PLATE_COEFFS = ["a", "b", "c", "d", "e", "f"]
-QUAD_COEFFS = ["eta_xx", "eta_xy", "eta_yy", "zeta_xx", "zeta_xy", "zeta_yy"]
 EFFECTS = ("aberration", "deflection", "proper_motion", "parallax", "calibration")
 
 
@@ -306,6 +305,26 @@ def _affine_fit(x, y, tx, ty, wx, wy, quadratic=False):
     return out, res
 
 
+def draw_noise(rng: np.random.Generator, sig_al, sig_ac, card: dict):
+    """The observation noise [rad] and outlier flags, as the simulator draws them from its
+    noise stream ``rng``: Gaussian with sigmas ``sig_al``, ``sig_ac`` (zero with
+    ``effects.noise = false``), then a ``truth.outlier_fraction`` of the observations
+    replaced by +-``truth.outlier_sigma`` sigma.  Returns (noise_eta, noise_zeta, outlier)."""
+    n_obs = len(sig_al)
+    if card["effects"]["noise"]:
+        n_eta, n_zeta = rng.normal(size=n_obs) * sig_al, rng.normal(size=n_obs) * sig_ac
+    else:
+        n_eta, n_zeta = np.zeros(n_obs), np.zeros(n_obs)
+    frac = card["truth"]["outlier_fraction"]
+    outlier = np.zeros(n_obs, bool)
+    if frac > 0:
+        outlier[rng.choice(n_obs, size=int(round(frac * n_obs)), replace=False)] = True
+        k = card["truth"]["outlier_sigma"]
+        n_eta = np.where(outlier, k * sig_al * rng.choice([-1.0, 1.0], n_obs), n_eta)
+        n_zeta = np.where(outlier, k * sig_ac * rng.choice([-1.0, 1.0], n_obs), n_zeta)
+    return n_eta, n_zeta, outlier
+
+
 def simulate(card: dict | None = None, seed: int = 0, *, progress: bool = False) -> xr.DataTree:
     """Simulate the observations of a card (``None``: the default card, ``default.toml``);
     returns the simulation DataTree.
@@ -346,18 +365,7 @@ def simulate(card: dict | None = None, seed: int = 0, *, progress: bool = False)
     # noise (Table 1) and optional outliers
     sig_al, sig_ac = instrument.noise_sigma(cat.gmag, allow_extrapolation=card["scenario"]["allow_extrapolation"])
     sig_al, sig_ac = sig_al[source] * card["truth"]["noise_scale"], sig_ac[source] * card["truth"]["noise_scale"]
-    n_obs = len(sel)
-    if card["effects"]["noise"]:
-        n_eta, n_zeta = rng_noise.normal(size=n_obs) * sig_al, rng_noise.normal(size=n_obs) * sig_ac
-    else:
-        n_eta, n_zeta = np.zeros(n_obs), np.zeros(n_obs)
-    frac = card["truth"]["outlier_fraction"]
-    outlier = np.zeros(n_obs, bool)
-    if frac > 0:
-        outlier[rng_noise.choice(n_obs, size=int(round(frac * n_obs)), replace=False)] = True
-        k = card["truth"]["outlier_sigma"]
-        n_eta = np.where(outlier, k * sig_al * rng_noise.choice([-1.0, 1.0], n_obs), n_eta)
-        n_zeta = np.where(outlier, k * sig_ac * rng_noise.choice([-1.0, 1.0], n_obs), n_zeta)
+    n_eta, n_zeta, outlier = draw_noise(rng_noise, sig_al, sig_ac, card)
     eta_obs, zeta_obs = out["eta"] + n_eta, out["zeta"] + n_zeta
     row_i = out["row"] - rows[0]
     mu_obs = np.asarray(instrument.mu_of_zeta(zeta_obs, out["row"]))

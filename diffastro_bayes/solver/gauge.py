@@ -87,7 +87,7 @@ def candidate_rows(lay: Layout, pos_eta: np.ndarray, pos_zeta: np.ndarray):
         fov_name = ("preceding", "following")
 
         def base(d, f, r, n):
-            return lay.n_plate + d * lay.n_cal_one + ((f * lay.n_rows + r) * lay.n_cols + n) * 3
+            return int(lay.cal_index(d, f, r, n))
 
         for d, direction in enumerate(("al", "ac")):
             for f in range(2):
@@ -190,6 +190,12 @@ def analyse(lay: Layout, card: dict, nm, pos_eta, pos_zeta):
     rejected = [names[i] for i in range(len(names)) if i not in set(kept)]
     cons = Constraints(tuple(names[i] for i in kept), jnp.asarray(Cs[kept]), jnp.asarray(Cg[kept]))
     return cons, GaugeAnalysis(rel, Ng.shape[0], cons.names, rejected)
+
+
+def description(cons: Constraints) -> str:
+    """The gauge as recorded in fit and sweep files (``posterior.attrs["gauge_constraints"]``):
+    the constraint names joined by ``"; "``, or a note that there are none."""
+    return "; ".join(cons.names) if cons.names else "none (prior-only regularisation)"
 
 
 def drop(cons: Constraints, k: int) -> Constraints:

@@ -125,7 +125,7 @@ def build_index(lay: Layout, data: PlateData) -> Index:
     frame = np.asarray(data.frame)
     plate = np.where(frame[:, None] > 0, (frame[:, None] - 1) * nc + np.arange(nc)[None], G)
     parts = [plate]
-    ccd = (np.asarray(data.fov) * lay.n_rows + np.asarray(data.row)) * lay.n_cols + np.asarray(data.col)
+    ccd = lay.ccd_index(data.fov, data.row, data.col)
     if lay.calibration:
         cal = lay.n_plate + 3 * ccd[:, None] + np.arange(3)[None]
         parts += [cal, cal + lay.n_cal_one]

@@ -50,7 +50,8 @@ def test_notebook_is_paired_and_stripped(name):
 @pytest.fixture(scope="module")
 def nb_env(tmp_path_factory):
     cache = tmp_path_factory.mktemp("nb_cache")
-    env = {"DIFFASTRO_NB_SMALL": "1", "DIFFASTRO_NB_CACHE": str(cache), "MPLBACKEND": "Agg",
+    env = {"DIFFASTRO_NB_SMALL": "1", "DIFFASTRO_NB_CACHE": str(cache),
+           "MPLBACKEND": "module://matplotlib_inline.backend_inline",  # figures become image outputs
            "JAX_COMPILATION_CACHE_DIR": str(tmp_path_factory.mktemp("jax_cache")),
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5"}
     old = {k: os.environ.get(k) for k in env}

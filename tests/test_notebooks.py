@@ -20,6 +20,14 @@ import pytest
 NB_DIR = Path(__file__).resolve().parent.parent / "notebooks"
 ORDER = ["quickstart", "posterior_uncertainty", "prior_sensitivity"]  # the quickstart writes the shared simulation
 TIMEOUT_S = 600
+EXPECTED_TEXT = {
+    # what each notebook must print: its key results, not just "no error"
+    "quickstart": ["Gauss-Newton iterations", "std(residual / sigma): AL", "stability_uas",
+                   "measured vs forecast residual std [uas]:", "z mean"],
+    "posterior_uncertainty": ["MAP: ", " constraints", "nuts/laplace"],
+    "prior_sensitivity": ["groups in the fit file:", "log_likelihood", "stability |std - sigma| per G bin",
+                          "largest change of any stability value [uas]:"],
+}
 
 
 def _code(nb):
@@ -42,7 +50,8 @@ def test_notebook_is_paired_and_stripped(name):
 @pytest.fixture(scope="module")
 def nb_env(tmp_path_factory):
     cache = tmp_path_factory.mktemp("nb_cache")
-    env = {"DIFFASTRO_NB_SMALL": "1", "DIFFASTRO_NB_CACHE": str(cache), "MPLBACKEND": "Agg",
+    env = {"DIFFASTRO_NB_SMALL": "1", "DIFFASTRO_NB_CACHE": str(cache),
+           "MPLBACKEND": "module://matplotlib_inline.backend_inline",  # figures become image outputs
            "JAX_COMPILATION_CACHE_DIR": str(tmp_path_factory.mktemp("jax_cache")),
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5"}
     old = {k: os.environ.get(k) for k in env}
@@ -61,5 +70,12 @@ def test_notebook_executes(name, nb_env, tmp_path):
     client = nbclient.NotebookClient(nb, timeout=TIMEOUT_S, kernel_name="python3",
                                      resources={"metadata": {"path": str(tmp_path)}})
     client.execute()  # raises CellExecutionError with the failing cell's traceback
-    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.output_type == "error"]
-    assert not errors
+    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
+    text = "".join(o.get("text", "") if o.output_type == "stream" else o.get("data", {}).get("text/plain", "")
+                   for o in outputs if o.output_type in ("stream", "execute_result", "display_data"))
+    missing = [t for t in EXPECTED_TEXT[name] if t not in text]
+    assert not missing, f"{name} did not print {missing}"
+    # every plt.show() of the notebook drew a figure
+    n_shows = (NB_DIR / f"{name}.py").read_text().count("plt.show()")
+    images = [o for o in outputs if o.output_type == "display_data" and "image/png" in o.get("data", {})]
+    assert n_shows > 0 and len(images) >= n_shows, (name, n_shows, len(images))

@@ -311,7 +311,7 @@ def _one_obs_of_star(star):
 
 def _two_stars_in_frame(frame):
     def mask(cd):
-        src, fr = np.asarray(cd["source_idx"].values), np.asarray(cd["frame_idx"].values)
+        fr = np.asarray(cd["frame_idx"].values)
         in_f = np.flatnonzero(fr == frame)
         return (fr != frame) | np.isin(np.arange(fr.size), in_f[:2])
     return mask

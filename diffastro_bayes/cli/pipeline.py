@@ -48,7 +48,7 @@ def cmd_solve(args):
     _check_nuts_options(args)
     io.check_outputs({"--out": args.out}, [args.input, *options.card_inputs(args.card)])
     sim = io.read_tree(args.input, kinds=("simulation",), command="solve")
-    card = cards.load_card(args.card, args.set) if args.card else _recorded(sim, args.set)
+    card = cards.load_card(args.card, args.set) if args.card else cards.override(fit.recorded_card(sim), args.set)
     opts = {k: v for k, v in (("chains", args.chains), ("warmup", args.warmup), ("draws", args.draws),
                               ("preconditioner", args.preconditioner)) if v is not None}
     t0 = time.perf_counter()
@@ -73,20 +73,6 @@ def _check_nuts_options(args):
                          f"--method {args.method} (its Laplace draws are the card's solver.n_draws)")
 
 
-def _recorded(sim, overrides):
-    from diffastro_bayes import cards
-    from diffastro_bayes.infer import fit
-
-    card = fit.recorded_card(sim)
-    return cards.card_from_dict({**card, **{}}) if not overrides else _override(card, overrides)
-
-
-def _override(card, overrides):
-    from diffastro_bayes import cards
-
-    base = cards.card_from_dict(card)
-    cards._merge(base, cards.parse_set(overrides))
-    return cards.validate(base)
 
 
 def cmd_run(args):

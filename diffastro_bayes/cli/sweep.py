@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 import time
 
 from diffastro_bayes.cli import options
@@ -14,7 +13,6 @@ def cmd_sweep(args):
     from diffastro_bayes import cards, io
     from diffastro_bayes.analysis.sweep import (
         dask_client,
-        parse_prior_option,
         parse_seeds,
         sweep_map,
     )
@@ -26,17 +24,13 @@ def cmd_sweep(args):
     if args.input:
         io.check_outputs({"--out": args.out}, [args.input, *options.card_inputs(args.card)])
         sim = io.read_tree(args.input, kinds=("simulation",), command="sweep --input")
-        card = cards.load_card(args.card, args.set) if args.card else fit.recorded_card(sim)
-        if args.set and not args.card:
-            base = copy.deepcopy(card)
-            cards._merge(base, cards.parse_set(args.set))
-            card = cards.validate(base)
+        card = cards.load_card(args.card, args.set) if args.card else cards.override(fit.recorded_card(sim), args.set)
     else:
         sim = None
         card = cards.load_card(args.card, args.set)
         io.check_outputs({"--out": args.out}, options.card_inputs(args.card, card))
     seeds = parse_seeds(args.seeds) if args.seeds else None
-    grid = dict(parse_prior_option(p) for p in args.prior) if args.prior else None
+    grid = cards.parse_grids(args.prior, "--prior") if args.prior else None
     t0 = time.perf_counter()
     if args.dask or args.scheduler:
         with dask_client(args.scheduler, args.workers, args.processes) as client:

@@ -30,7 +30,6 @@ simulation-based calibration behind ``diffastro sbc``.
 
 from __future__ import annotations
 
-import copy
 import functools
 import time
 import warnings
@@ -48,6 +47,7 @@ from diffastro_bayes import __version__, cards, errors, memory, solver
 from diffastro_bayes.infer import fit, model
 from diffastro_bayes.io.trees import KIND_ATTR
 from diffastro_bayes.plate import Layout, residuals, unpack
+from diffastro_bayes.solver import gauge
 
 LOGLIK_DRAWS = model.LOGLIK_DRAWS
 """Draws (over all chains) with a pointwise ``log_likelihood`` in the fit files."""
@@ -430,9 +430,7 @@ def fit_nuts(sim_tree: xr.DataTree, card: dict, *, chains=None, warmup=None, dra
         raise errors.CardError(f"unknown NUTS preconditioner {pre!r} (whitened, dense_mass or plain)")
     run_card = card
     if pre == "plain":
-        run_card = copy.deepcopy(card)
-        run_card["gauge"]["mode"] = "prior"
-        cards.validate(run_card)
+        run_card = cards.override(card, {"gauge.mode": "prior"})
     lay = fit.layout_from(sim_tree, run_card)
     memory.check(memory.estimate_nuts(lay.n_src, lay.n_frame, lay.n_global, chains, draws, n_params_star=lay.ns,
                                       n_obs=sim_tree["observed_data"].sizes["obs"], dense=pre != "plain"))
@@ -453,7 +451,7 @@ def _tree(sim_tree, res, card, post_p, extra, times, pre, chains, warmup, draws,
     coords = fit._coords(sim_tree, lay)
     post = fit.params_dataset(post_p, lay, coords, ("chain", "draw"))
     stats = _sample_stats(extra)
-    gauge_desc = "; ".join(res.constraints.names) if res.constraints.names else "none (prior-only regularisation)"
+    gauge_desc = gauge.description(res.constraints)
     attrs = {"method": "nuts", "inference_library": f"numpyro {numpyro.__version__} NUTS", "preconditioner": pre,
              "chains": chains, "warmup": warmup, "draws": draws, "chain_method": method,
              "gauge_mode": card["gauge"]["mode"], "gauge_constraints": gauge_desc,

@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-import copy
 
 import jax.numpy as jnp
 import numpy as np
 import xarray as xr
 
-from diffastro_bayes import cards, errors, solver
+from diffastro_bayes import cards, errors, io, solver
 from diffastro_bayes.errors import SBCError
-from diffastro_bayes.infer import fit, model
+from diffastro_bayes.infer import fit
 from diffastro_bayes.io.trees import KIND_ATTR
 from diffastro_bayes.infer.nuts import (
     constraint_matrix,
@@ -23,10 +22,12 @@ from diffastro_bayes.plate import predict, unpack
 
 # --- simulation-based calibration ---------------------------------------------------------------
 
-SBC_SCENARIO = {"scan": {"n_transits": 4, "n_columns": 4}, "scenario": {"gmag_max": 14.0}}
-"""The small scenario ``diffastro sbc`` uses when no card is given: the full linear model
-with calibration, 4 transits x 4 columns (16 frames), G < 14 (~95 stars, ~760
-parameters, 70 gauge constraints)."""
+SBC_SCENARIO = {"scan": {"n_transits": 4, "n_columns": 4}, "scenario": {"gmag_max": 14.0},
+                "priors": {"pm": {"scale": 47.0}}}
+"""The small scenario ``diffastro sbc`` uses when no card is given: the default card (the
+full linear model with calibration) at 4 transits x 4 columns (16 frames), G < 14 (~95
+stars, ~760 parameters), with the population proper-motion prior of the paper's cards
+(47 mas/yr per component) that SBC draws its truths from."""
 
 
 def _draw_prior(rng, kind, loc, scale, df, base):
@@ -39,10 +40,7 @@ def _draw_prior(rng, kind, loc, scale, df, base):
 
 def sbc_card(overrides=None) -> dict:
     """The small SBC scenario (:data:`SBC_SCENARIO`) with ``--set``-style overrides."""
-    card = cards.card_from_dict(copy.deepcopy(SBC_SCENARIO))
-    if overrides:
-        cards._merge(card, cards.parse_set(overrides))
-    return cards.validate(card)
+    return cards.override(cards.default_card(SBC_SCENARIO), overrides)
 
 
 def draw_truth(rng, res: fit.MapResult, base: np.ndarray, keep: np.ndarray | None = None) -> np.ndarray:
@@ -100,17 +98,9 @@ def sbc_parameters(res: fit.MapResult, gmag) -> list[tuple[str, int]]:
         R, Cc = lay.n_rows, lay.n_cols
         for d, name in enumerate(("cal_al", "cal_ac")):
             for fov, r, col, deg in ((0, 0, 0, 0), (1, R // 2, Cc // 2, 1), (0, R - 1, Cc - 1, 2)):
-                i = lay.n_plate + d * lay.n_cal_one + ((fov * R + r) * Cc + col) * 3 + deg
+                i = int(lay.cal_index(d, fov, r, col, deg))
                 out.append((f"{name}[fov={fov}, row={r}, col={col}, deg={deg}]", n_s + i))
     return out
-
-
-def _with_observations(geo: xr.DataTree, eta, zeta) -> xr.DataTree:
-    od = geo["observed_data"].to_dataset().copy()
-    od["eta"] = od["eta"].copy(data=np.asarray(eta))
-    od["zeta"] = od["zeta"].copy(data=np.asarray(zeta))
-    return xr.DataTree.from_dict({"/": xr.Dataset(attrs=dict(geo.attrs)), "observed_data": od,
-                                  "constant_data": geo["constant_data"].to_dataset()})
 
 
 def run_sbc(card: dict, n_sims: int = 100, *, seed: int = 0, method: str = "nuts", warmup: int = 100,
@@ -152,7 +142,7 @@ def run_sbc(card: dict, n_sims: int = 100, *, seed: int = 0, method: str = "nuts
     params = sbc_parameters(res0, np.asarray(geo["constant_data"]["gmag"].values))
     idx = np.array([i for _, i in params])
     rng = np.random.default_rng(seed + 1)
-    t_df = model.likelihood_df(card)
+    t_df = cards.likelihood_df(card)
     sampler = get_sampler(lay, card, "whitened", 1, warmup, n_ranks * thin) if method == "nuts" else None
     ranks, skipped = [], 0
     keep = vague_elements(res0)
@@ -161,7 +151,7 @@ def run_sbc(card: dict, n_sims: int = 100, *, seed: int = 0, method: str = "nuts
         pe, pz = (np.asarray(a) for a in predict(unpack(lay, *split_theta(lay, jnp.asarray(theta))), res0.data))
         se, sz = np.asarray(res0.data.sigma_eta), np.asarray(res0.data.sigma_zeta)
         noise = (lambda n: rng.normal(size=n)) if t_df is None else (lambda n: rng.standard_t(t_df, size=n))
-        tree = _with_observations(geo, pe + se * noise(len(pe)), pz + sz * noise(len(pz)))
+        tree = io.with_observations(geo, pe + se * noise(len(pe)), pz + sz * noise(len(pz)))
         try:
             res = fit.solve_map(tree, card)
         except errors.UnderdeterminedError:

@@ -26,10 +26,13 @@ from .trees import (  # noqa: F401
     MAX_SIGMA,
     MIN_SIGMA,
     OBS_VARS,
+    PLATE_COEFFS,
+    QUAD_COEFFS,
     file_kind,
     read_tree,
     require_kind,
     validate_observations,
+    with_observations,
     write_tree,
 )
 from .catalogue import (  # noqa: F401

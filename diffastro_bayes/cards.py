@@ -119,7 +119,6 @@ card leaves out; it is never used as a card by itself (its ``priors.pm.scale`` o
 mas/yr): the default card is the shipped ``default.toml``, see :func:`default_card`."""
 
 PRIOR_FAMILIES = ("flat", "normal", "student_t", "laplace")
-MAX_STARS = 1e6  # synthetic fields: every star x frame pair is held in memory
 MAX_TRANSITS = 1461  # a year of EPSL at four transits a day
 
 
@@ -186,17 +185,12 @@ def validate(card: dict) -> dict:
         need(sc[key] > 0, f"scenario.{key} must be positive")
     need(sc["pm_median_masyr"] < sc["pm_max_masyr"], "scenario.pm_median_masyr must be below scenario.pm_max_masyr")
     if not sc["catalogue"]:
-        from diffastro_bayes.physics.catalogue import G_PIVOT, expected_count
+        from diffastro_bayes.physics.catalogue import G_PIVOT
 
         need(sc["gmag_min"] < G_PIVOT, f"scenario.gmag_min must be below {G_PIVOT:g} for a synthetic field "
              "(n_g13 counts the stars from gmag_min to G = 13)")
-        import numpy as np
-
-        with np.errstate(over="ignore"):  # an extrapolated faint limit can overflow: inf stars
-            n_exp = expected_count(width_al=1.0, width_ac=1.0, gmag_min=sc["gmag_min"], gmag_max=sc["gmag_max"],
-                                   n_g13=sc["n_g13"])
-        need(n_exp <= MAX_STARS, f"the synthetic field would hold {n_exp:.3g} stars on average; at most "
-             f"{MAX_STARS:.0e} fit in memory (lower scenario.n_g13 or scenario.gmag_max)")
+        # how many stars fit in memory is the memory guard's question (diffastro_bayes.memory, checked
+        # by simulate() against this machine), not the card's
     try:
         from astropy.time import Time
 

@@ -134,12 +134,15 @@ OVERWRITE_CASES = {
     "report_out_holds_input": ("report", lambda w: ["report", w["index_fit"], "--out", w["index_fit"].parent],
                                "index.html would overwrite the input"),
     "run_out_is_card": ("run", lambda w: ["run", w["card"], "--out", w["card"]], "is not a directory"),
-    "run_out_holds_card": ("run", lambda w: ["run", w["simnc_card"], "--out", w["simnc_card"].parent],
-                           "sim.nc would overwrite the input"),
+    "run_out_holds_catalogue": ("run", lambda w: _with_tiny("run", "--set", f"scenario.catalogue='{w['stab_cat']}'",
+                                                            "--out", w["stab_cat"].parent),
+                                "stability.csv would overwrite the input"),
+    "run_card_named_like_output": ("run", lambda w: ["run", w["simnc_card"], "--out", w["simnc_card"].parent],
+                                   "card files end in .toml"),
     "paper_out_is_card": ("paper", lambda w: ["paper", "--cards", w["card"], "--out", w["card"]], "is not a directory"),
     "sbc_out_is_card": ("sbc", lambda w: ["sbc", w["card"], "--out", w["card"]], "is not a directory"),
-    "sbc_out_holds_card": ("sbc", lambda w: ["sbc", w["sbcnc_card"], "--out", w["sbcnc_card"].parent],
-                           "sbc.nc would overwrite the input"),
+    "sbc_card_named_like_output": ("sbc", lambda w: ["sbc", w["sbcnc_card"], "--out", w["sbcnc_card"].parent],
+                                   "card files end in .toml"),
 }
 
 
@@ -155,7 +158,10 @@ def test_no_command_writes_over_its_inputs(case, work, capsys, no_work):
     sub.mkdir()
     w["index_fit"] = sub / "index.html"  # a fit file named like a report output, in --out
     w["index_fit"].write_bytes(work["fit"].read_bytes())
-    w["simnc_card"] = sub / "sim.nc"  # a card file named like a run output, in --out
+    w["stab_cat"] = sub / "stability.csv"  # a catalogue named like a run output, in --out
+    w["stab_cat"].write_text("source_id,ra,dec,pmra,pmdec,phot_g_mean_mag\n")
+    # a card named like an output: refused as a card (card files end in .toml) before any output exists
+    w["simnc_card"] = sub / "sim.nc"
     w["simnc_card"].write_bytes(work["card"].read_bytes())
     w["sbcnc_card"] = sub / "sbc.nc"
     w["sbcnc_card"].write_bytes(work["card"].read_bytes())

@@ -73,6 +73,7 @@ def test_absurd_laplace_draws_refused(capsys, tmp_path, monkeypatch, tiny_file):
     from diffastro_bayes.infer import fit
 
     monkeypatch.setattr(fit, "laplace_draws", _never("laplace_draws"))
+    monkeypatch.setattr(fit, "solve_map", _never("solve_map"))  # refused before the MAP runs
     rc, out, err = _run(capsys, "solve", str(tiny_file), "--quiet", "--set", "solver.n_draws=100000000",
                         "--out", str(tmp_path / "fit.nc"))
     assert rc == 2 and len(err) == 1, err

@@ -85,7 +85,6 @@ CARD_CASES = [
     ("scenario.gmag_max=17.0", "outside the noise model's range 10..16"),
     ("scenario.gmag_min=9.0", "outside the noise model's range 10..16"),
     ("scenario.gmag_max=nan", "must be a finite number"),
-    ("scenario.n_g13=1e300", "fit in memory"),
     ("scenario.gmag_min=13.5", "scenario.gmag_min must be below 13"),
     ("scenario.pm_median_masyr=5000.0", "pm_median_masyr must be below"),
     ("scan.n_transits=0", "scan.n_transits must be at least 1"),
@@ -106,6 +105,15 @@ def test_bad_card_setting(setting, needle, tmp_path, capsys):
     assert not out.exists() and not tmp_files(tmp_path)
     with pytest.raises(errors.CardError, match="."):
         cards.load_card(None, [setting])
+
+
+def test_absurd_star_count_refused_by_the_memory_guard(tmp_path, capsys):
+    """A card is valid on any machine; the job it asks for is refused before it allocates
+    (diffastro_bayes.memory), with the estimate in the message."""
+    out = tmp_path / "sim.nc"
+    rc, _, err = run(capsys, "simulate", "--set", "scenario.n_g13=1e300", "--out", out)
+    assert_clean_error(rc, err, "needs ~")
+    assert not out.exists() and not tmp_files(tmp_path)
 
 
 def test_conflicting_set_options(tmp_path, capsys):

@@ -29,6 +29,7 @@ the reference positions against the baseline fit and the stability table of each
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -94,7 +95,9 @@ def psense_values(tree: xr.DataTree, group: str = "prior", *, group_var_names=No
 
     view = psense_view(tree, permute_seed)
     with np.errstate(divide="ignore", invalid="ignore"):
-        return psense(view, group=group, var_names=var_names, group_var_names=group_var_names)
+        with warnings.catch_warnings():  # arviz_stats' own use of DataTree.ds (theirs, not ours)
+            warnings.filterwarnings("ignore", message="DataTree.ds is deprecated", category=FutureWarning)
+            return psense(view, group=group, var_names=var_names, group_var_names=group_var_names)
 
 
 def _medians(ds: xr.Dataset) -> dict:

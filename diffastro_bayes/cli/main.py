@@ -15,7 +15,6 @@ import importlib
 import signal
 import sys
 import threading
-import warnings
 
 COMMANDS = {
     "simulate": ("pipeline", "simulate observations for a card"),
@@ -81,9 +80,7 @@ def main(argv=None) -> int:
     if threading.current_thread() is threading.main_thread():
         old_term = signal.signal(signal.SIGTERM, on_sigterm)
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("default")
-            args.func(args)
+        args.func(args)  # warnings keep Python's default filters (no forced "default" action)
     except errors.USER_ERRORS as err:
         print(f"diffastro {args.command}: error: {err}", file=sys.stderr)
         return 2

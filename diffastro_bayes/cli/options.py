@@ -57,11 +57,11 @@ def card_inputs(card_arg, card: dict | None = None) -> list[Path]:
     the catalogue named by its ``scenario.catalogue``."""
     paths = []
     if card_arg is not None:
-        from diffastro_bayes import cards
+        from diffastro_bayes import cards, errors
 
         try:
             paths.append(cards.resolve_card_path(card_arg))
-        except Exception:  # noqa: BLE001 - loading the card reports it
+        except errors.CardError:  # loading the card reports it
             pass
     if card is not None and card.get("scenario", {}).get("catalogue"):
         paths.append(Path(card["scenario"]["catalogue"]))

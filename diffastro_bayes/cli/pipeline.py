@@ -33,6 +33,7 @@ def solve_tree(sim, card, method="map", *, progress=True, nuts_options=None, see
 
     io.validate_observations(sim)
     if method == "map":
+        fit.check_memory(sim, card, card["solver"]["n_draws"])  # the fit file's draws too, before the MAP runs
         res = fit.solve_map(sim, card, progress=progress)
         return fit.fit_tree(sim, res, seed=seed)
     from diffastro_bayes.infer import nuts

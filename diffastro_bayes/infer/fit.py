@@ -179,12 +179,19 @@ def problem(tree: xr.DataTree, card: dict):
     return lay, data, solver.build_index(lay, data)
 
 
+def check_memory(tree: xr.DataTree, card: dict, n_draws: int = 0) -> None:
+    """Refuse (:class:`errors.ResourceError`, with the estimate) a MAP fit, and with
+    ``n_draws`` its fit file with that many Laplace draws, that would not fit in this
+    machine's memory (:mod:`diffastro_bayes.memory`), before anything is allocated."""
+    lay = layout_from(tree, card)
+    memory.check(memory.estimate_map(lay.n_src, lay.n_frame, lay.n_global, n_draws,
+                                     n_obs=tree["observed_data"].sizes["obs"], n_params_star=lay.ns))
+
+
 def solve_map(tree: xr.DataTree, card: dict | None = None, *, progress: bool = False) -> MapResult:
     """MAP of the plate model and its Laplace covariance, for an observation DataTree."""
     card = card if card is not None else recorded_card(tree)
-    lay = layout_from(tree, card)
-    memory.check(memory.estimate_map(lay.n_src, lay.n_frame, lay.n_global, n_obs=tree["observed_data"].sizes["obs"],
-                                     n_params_star=lay.ns))
+    check_memory(tree, card)
     lay, data, idx = problem(tree, card)
     prior = solver.prior_vectors(card, lay)
     theta_s, theta_g = initial_guess(lay, data)
@@ -391,8 +398,7 @@ def fit_tree(tree: xr.DataTree, res: MapResult, *, n_draws: int | None = None, s
     lay = res.layout
     coords = _coords(tree, lay)
     n_draws = n_draws or res.card["solver"]["n_draws"]
-    memory.check(memory.estimate_map(lay.n_src, lay.n_frame, lay.n_global, n_draws, n_obs=int(res.data.eta.shape[0]),
-                                     n_params_star=lay.ns))
+    check_memory(tree, res.card, n_draws)
     draws = laplace_draws(res, n_draws, seed)
     post = params_dataset({k: np.asarray(v)[None] for k, v in draws.items()}, lay, coords, ("chain", "draw"))
     gauge_desc = gauge.description(res.constraints)

@@ -27,6 +27,7 @@ from typing import Any
 
 from diffastro_bayes.errors import CardError
 from diffastro_bayes.physics import instrument
+from diffastro_bayes.physics.catalogue import G_PIVOT
 
 _PRIOR = lambda family, scale, df=4.0: {"family": family, "scale": scale, "df": df}  # noqa: E731
 
@@ -185,8 +186,6 @@ def validate(card: dict) -> dict:
         need(sc[key] > 0, f"scenario.{key} must be positive")
     need(sc["pm_median_masyr"] < sc["pm_max_masyr"], "scenario.pm_median_masyr must be below scenario.pm_max_masyr")
     if not sc["catalogue"]:
-        from diffastro_bayes.physics.catalogue import G_PIVOT
-
         need(sc["gmag_min"] < G_PIVOT, f"scenario.gmag_min must be below {G_PIVOT:g} for a synthetic field "
              "(n_g13 counts the stars from gmag_min to G = 13)")
         # how many stars fit in memory is the memory guard's question (diffastro_bayes.memory, checked

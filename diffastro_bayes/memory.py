@@ -66,6 +66,7 @@ import os
 from dataclasses import dataclass, field
 
 from diffastro_bayes.errors import ResourceError
+from diffastro_bayes.physics.catalogue import expected_count
 
 GB = 1e9
 MB = 1e6
@@ -143,8 +144,6 @@ def expected_stars(scenario: dict) -> float:
     """Stars of a synthetic field (the card's ``[scenario]``): the expectation plus five
     Poisson sigmas (``inf`` where an extrapolated faint limit overflows)."""
     import numpy as np
-
-    from diffastro_bayes.physics.catalogue import expected_count
 
     with np.errstate(over="ignore"):
         n = float(expected_count(width_al=1.0, width_ac=1.0, gmag_min=scenario["gmag_min"],

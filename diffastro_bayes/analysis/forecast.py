@@ -33,7 +33,8 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
-from diffastro_bayes import cards, errors, solver
+from diffastro_bayes import cards, errors, simulate, solver
+from diffastro_bayes.analysis import diagnostics
 from diffastro_bayes.infer import fit
 from diffastro_bayes.physics import constants as C
 from diffastro_bayes.plate import data_from, layout_from, unpack
@@ -207,8 +208,6 @@ def forecast(tree: xr.DataTree, card: dict | None = None) -> Forecast:
 
 def predicted_stability(tree: xr.DataTree, leverage, bins=None) -> pd.DataFrame:
     """Predicted residual std per G bin from the leverages (see the module docstring)."""
-    from diffastro_bayes.analysis import diagnostics
-
     bins = diagnostics.G_BINS if bins is None else bins
     cd = tree["constant_data"]
     src = np.asarray(cd["source_idx"].values)
@@ -236,8 +235,6 @@ def predicted_stability(tree: xr.DataTree, leverage, bins=None) -> pd.DataFrame:
 
 def forecast_card(card_name=None, overrides=None, seed: int = 0) -> Forecast:
     """Simulate a card's geometry (noise as in the card; it does not enter) and forecast it."""
-    from diffastro_bayes import simulate
-
     card = cards.load_card(card_name, overrides)
     return forecast(simulate.simulate(card, seed=seed), card)
 

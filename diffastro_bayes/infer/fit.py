@@ -17,9 +17,8 @@ import numpy as np
 import xarray as xr
 
 from diffastro_bayes import __version__, cards, errors, memory, solver
-from diffastro_bayes.io.trees import KIND_ATTR
+from diffastro_bayes.io.trees import KIND_ATTR, PLATE_COEFFS, QUAD_COEFFS
 from diffastro_bayes.physics import constants as C
-from diffastro_bayes.io.trees import PLATE_COEFFS, QUAD_COEFFS
 from diffastro_bayes.physics.geometry import to_tangent
 from diffastro_bayes.plate import (
     Layout,

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 import jax.numpy as jnp
 import numpy as np
 import xarray as xr
@@ -10,7 +9,6 @@ import xarray as xr
 from diffastro_bayes import cards, errors, io, solver
 from diffastro_bayes.errors import SBCError
 from diffastro_bayes.infer import fit
-from diffastro_bayes.io.trees import KIND_ATTR
 from diffastro_bayes.infer.nuts import (
     constraint_matrix,
     flat_params,
@@ -18,6 +16,7 @@ from diffastro_bayes.infer.nuts import (
     pack_draws,
     split_theta,
 )
+from diffastro_bayes.io.trees import KIND_ATTR
 from diffastro_bayes.plate import predict, unpack
 
 # --- simulation-based calibration ---------------------------------------------------------------

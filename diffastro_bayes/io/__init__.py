@@ -6,15 +6,19 @@ from .atomic import (  # noqa: F401
     atomic_output,
     check_not_input,
     check_output_dir,
-    make_output_dir,
     check_output_path,
     check_outputs,
+    make_output_dir,
     one_line,
     serialise,
     write_bytes,
     write_csv,
     write_figure,
     write_text,
+)
+from .catalogue import (  # noqa: F401
+    load_catalogue,
+    save_catalogue,
 )
 from .trees import (  # noqa: F401
     CONST_VARS,
@@ -34,8 +38,4 @@ from .trees import (  # noqa: F401
     validate_observations,
     with_observations,
     write_tree,
-)
-from .catalogue import (  # noqa: F401
-    load_catalogue,
-    save_catalogue,
 )

@@ -25,7 +25,14 @@ import xarray as xr
 
 from diffastro_bayes.errors import FileFormatError, FileKindError
 from diffastro_bayes.io.atomic import check_output_path, one_line, write_bytes
-from diffastro_bayes.physics.constants import AS2RAD, CCD_AC_PIXELS, CCD_ROW_GAP_AS, N_CCD_ROWS, PIXEL_AC_RAD, UAS2RAD
+from diffastro_bayes.physics.constants import (
+    AS2RAD,
+    CCD_AC_PIXELS,
+    CCD_ROW_GAP_AS,
+    N_CCD_ROWS,
+    PIXEL_AC_RAD,
+    UAS2RAD,
+)
 
 
 def write_tree(tree: xr.DataTree, path: str | os.PathLike) -> Path:

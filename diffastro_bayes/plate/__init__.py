@@ -4,8 +4,8 @@ their layout and the prediction of the observed field angles.  Never sees the tr
 from __future__ import annotations
 
 from .equations import (  # noqa: F401
-    Layout,
     PLATE_IDENTITY,
+    Layout,
     PlateData,
     data_from,
     join_global,

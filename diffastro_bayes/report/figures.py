@@ -38,8 +38,10 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
+from diffastro_bayes import io
 from diffastro_bayes.analysis import diagnostics
 from diffastro_bayes.errors import ReportError
+from diffastro_bayes.infer import fit as fitmod
 from diffastro_bayes.io.atomic import write_figure
 from diffastro_bayes.physics import constants as C
 from diffastro_bayes.physics import instrument
@@ -69,8 +71,6 @@ def save_figure(fig, path, dpi: int = 110) -> Path:
 def as_fit_tree(fit) -> xr.DataTree:
     if isinstance(fit, xr.DataTree):
         return fit
-    from diffastro_bayes import io
-
     return io.read_tree(fit, kinds=io.FIT_KINDS)
 
 
@@ -90,8 +90,6 @@ def fit_label(tree: xr.DataTree, default: str = "fit") -> str:
 def model_kind(tree: xr.DataTree) -> str:
     """``"perfect"`` (no calibration, no proper motion in data and model), ``"linear_pm"``
     (proper motions, no calibration) or ``"full"`` (calibration fitted)."""
-    from diffastro_bayes.infer import fit as fitmod
-
     try:
         card = fitmod.recorded_card(tree)
     except Exception:  # noqa: BLE001
@@ -121,8 +119,6 @@ def need_groups(tree, groups, what):
 
 
 def _gmax(tree, g) -> float:
-    from diffastro_bayes.infer import fit as fitmod
-
     try:
         return float(fitmod.recorded_card(tree)["scenario"]["gmag_max"])
     except Exception:  # noqa: BLE001 - only a title

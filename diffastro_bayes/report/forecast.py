@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from diffastro_bayes.report.figures import KIND_STYLE, plt
+
 PLOT_BLOCKS = ["eta0", "zeta0", "pm_eta", "plate_cf", "cal_al_deg0", "cal_ac_deg0"]
 
 
@@ -13,8 +15,6 @@ def figure_forecast(df: pd.DataFrame, blocks=PLOT_BLOCKS):
     the magnitude limit, one colour per model; last panels: measurements per free unknown
     with the paper's rule of thumb (3), and the fewest stars on one CCD (the full model's
     576 calibration unknowns need 3 per CCD), with the under-determined cards marked."""
-    from diffastro_bayes.report import KIND_STYLE, plt
-
     blocks = [b for b in blocks if b in set(df.block)]
     n = len(blocks) + 2
     ncol = 3

@@ -9,10 +9,12 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
-from diffastro_bayes import errors
-from diffastro_bayes.analysis import diagnostics
+from diffastro_bayes import cards, errors, io, simulate
+from diffastro_bayes.analysis import diagnostics, forecast
 from diffastro_bayes.errors import ReportError
+from diffastro_bayes.infer import fit
 from diffastro_bayes.io.atomic import make_output_dir, write_csv, write_text
+from diffastro_bayes.plate import layout_from
 from diffastro_bayes.report.figures import card_kind, save_figure
 from diffastro_bayes.report.page import make_report, stability_all
 
@@ -41,10 +43,6 @@ def run_card(name: str, overrides: dict | None = None, seed: int = 0, *, progres
     An under-determined card (:class:`errors.UnderdeterminedError`) is a result, not a
     failure: it is recorded with its message and the rule-of-thumb counts.  With
     ``reuse``, an existing ``fit_path`` is read instead of simulating and solving again."""
-    from diffastro_bayes import cards, io, simulate
-    from diffastro_bayes.analysis import forecast
-    from diffastro_bayes.infer import fit
-
     card = cards.load_card(name, overrides or None)
     rec = {"card": name, "model": card_kind(card), "gmag_max": card["scenario"]["gmag_max"], "seed": seed,
            "status": "ok", "message": "", "tree": None}
@@ -82,8 +80,6 @@ def run_card(name: str, overrides: dict | None = None, seed: int = 0, *, progres
 
 def record_from_fit(name: str, tree: xr.DataTree, seed: int | None = None) -> dict:
     """A :func:`run_card` record for an existing fit tree (its recorded card)."""
-    from diffastro_bayes.infer import fit
-
     card = fit.recorded_card(tree)
     rec = {"card": name, "model": card_kind(card), "gmag_max": card["scenario"]["gmag_max"],
            "seed": int(tree.attrs.get("seed", -1)) if seed is None else seed, "status": "ok", "message": "",
@@ -96,8 +92,6 @@ def record_from_fit(name: str, tree: xr.DataTree, seed: int | None = None) -> di
 
 
 def _counts_into(rec, tree, card):
-    from diffastro_bayes.plate import layout_from
-
     cd = tree["constant_data"]
     lay = layout_from(tree, card)
     rec["n_stars"] = int(cd.sizes["source"])
@@ -109,8 +103,6 @@ def _counts_into(rec, tree, card):
 
 def _summarise(rec: dict, tree: xr.DataTree) -> None:
     """Residual statistics of a fit and its Fisher forecast, into a run record."""
-    from diffastro_bayes.analysis import forecast
-
     al, ac = diagnostics.normalized_residual_std(tree)
     rec["norm_std_al"], rec["norm_std_ac"] = al, ac
     fc = forecast.forecast(tree)
@@ -222,8 +214,6 @@ def run_paper(out_dir, *, quick: bool = False, seed: int = PAPER_SEED, cards_lis
     perfect-instrument and full-model fits, as the paper; Figs. 3, 4 and 6 show the
     faintest full-model fit), ``fig_forecast.png``, ``index.html`` and, unless
     ``write_fits`` is false, ``fits/<card>.nc``.  Returns the records."""
-    from diffastro_bayes import cards
-
     out = make_output_dir(out_dir)
     names = list(cards_list or (QUICK_CARDS if quick else PAPER_CARDS))
     base = QUICK_OVERRIDES if quick else PAPER_OVERRIDES

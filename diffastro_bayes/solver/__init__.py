@@ -5,12 +5,12 @@ chord steps, covariance, perturbation draws (``normal_equations``), and the gaug
 from __future__ import annotations
 
 from .normal_equations import (  # noqa: F401
-    Constraints,
     FAMILY_CODE,
     FLAT,
     LAPLACE,
     NORMAL,
     STUDENT_T,
+    Constraints,
     Factor,
     Index,
     Normal,

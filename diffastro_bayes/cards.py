@@ -102,6 +102,10 @@ DEFAULTS: dict[str, Any] = {
         "preconditioner": "whitened",  # "whitened", "dense_mass" or "plain"
         "max_tree_depth": 10,
         "target_accept": 0.8,
+        # keep every thin-th draw of each chain in the fit file (posterior, sample_stats,
+        # log_likelihood, log_prior alike; diagnostics use all draws); 0 = automatic: the
+        # smallest thinning that keeps log_likelihood within 64 MiB (infer.model.LOGLIK_BYTES)
+        "thin": 0,
     },
 }
 
@@ -227,6 +231,7 @@ def validate(card: dict) -> dict:
     need(n["preconditioner"] in ("whitened", "dense_mass", "plain"), "nuts.preconditioner must be whitened, dense_mass or plain")
     need(0 < n["target_accept"] < 1, "nuts.target_accept must be in (0, 1)")
     need(n["max_tree_depth"] >= 1, "nuts.max_tree_depth must be at least 1")
+    need(n["thin"] >= 0, "nuts.thin must be 0 (automatic) or a positive integer")
     return card
 
 

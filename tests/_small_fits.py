@@ -4,8 +4,8 @@ test session and shared by test_report, test_forecast and test_sensitivity."""
 from __future__ import annotations
 
 N_DRAWS = 200
-"""Laplace draws in the small fit tree: the number of draws with a pointwise log
-likelihood in the fit files (:data:`nuts.LOGLIK_DRAWS`), so every group has the same draws."""
+"""Laplace draws in the small fit tree (every one of them has a pointwise log likelihood
+and log prior, on the posterior's chain and draw coordinates)."""
 
 _CACHE: dict = {}
 

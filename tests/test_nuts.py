@@ -8,6 +8,7 @@ reduced SBC.
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
@@ -15,12 +16,14 @@ from pathlib import Path
 
 import arviz as az
 import numpy as np
+import pandas as pd
 import pytest
+import xarray as xr
 from test_model import toy_card, toy_tree
 
 from diffastro_bayes import cli, errors, io
 from diffastro_bayes.cli.main import build_parser
-from diffastro_bayes.infer import fit, nuts, sbc
+from diffastro_bayes.infer import fit, model, nuts, sbc
 from diffastro_bayes.report import sbc as report_sbc
 
 CHAINS, WARMUP, DRAWS = 2, 100, 200
@@ -116,13 +119,121 @@ def test_log_groups_and_psense(toy_nuts, toy_map_tree):
         ll, lp = tree["log_likelihood"], tree["log_prior"]
         assert ll["eta"].dims == ("chain", "draw", "obs") == ll["zeta"].dims
         assert ll.sizes["obs"] == tree["observed_data"].sizes["obs"]
-        assert ll.sizes["chain"] * ll.sizes["draw"] <= 200
         assert set(lp.data_vars) == {"eta0", "zeta0", "pm_eta", "pm_zeta", "plate"}
-        assert lp.sizes["draw"] == tree["posterior"].sizes["draw"]
         assert np.all(np.isfinite(ll["eta"].values))
         ps = az.psense(tree, var_names=["pm_eta"], group="prior")
         assert np.all(np.isfinite(ps["pm_eta"].values))
     assert toy_map_tree["log_likelihood"].sizes["draw"] == 200
+
+
+def _same_draws(tree):
+    """The chain and draw coordinates of posterior, sample_stats, log_likelihood, log_prior agree."""
+    post = tree["posterior"]
+    for g in ("sample_stats", "log_likelihood", "log_prior"):
+        if g in tree.children:
+            for d in ("chain", "draw"):
+                np.testing.assert_array_equal(tree[g][d].values, post[d].values, err_msg=f"{g}.{d}")
+
+
+def test_log_groups_lie_on_the_posterior_draws(toy_nuts, toy_map_tree):
+    """MAP (Laplace draws) and NUTS fits: log_likelihood and log_prior on exactly the
+    posterior's chains and draws (the toy is small, so the default thinning keeps all)."""
+    for tree in (toy_nuts, toy_map_tree):
+        _same_draws(tree)
+    assert toy_nuts["log_likelihood"].sizes["draw"] == DRAWS and toy_nuts["posterior"].attrs["thin"] == 1
+    assert toy_map_tree["log_likelihood"].sizes["draw"] == toy_map_tree["posterior"].sizes["draw"] == 200
+
+
+def _psense_summary(tree):
+    with np.errstate(divide="ignore", invalid="ignore"):  # frame 0's plate is fixed: left out
+        return az.psense_summary(tree, var_names=["pm_eta", "pm_zeta", "plate"], coords={"frame": np.arange(1, 8)})
+
+
+def test_psense_summary_on_the_file_equals_the_hand_aligned_tree(tmp_path, toy_nuts):
+    """arviz.psense_summary on a NUTS fit file read back as it is gives what it gives on
+    a tree whose posterior is selected by hand to the draws that have a log likelihood,
+    with a likelihood column (not NaN)."""
+    io.write_tree(toy_nuts, tmp_path / "fit.nc")
+    tree = io.read_tree(tmp_path / "fit.nc", kinds=("nuts_fit",))
+    _same_draws(tree)
+    ll = tree["log_likelihood"]
+    sel = {"chain": ll["chain"].values, "draw": ll["draw"].values}
+    hand = xr.DataTree.from_dict({"posterior": tree["posterior"].to_dataset().sel(sel),
+                                  "log_likelihood": ll.to_dataset(),
+                                  "log_prior": tree["log_prior"].to_dataset().sel(sel)})
+    got, ref = _psense_summary(tree), _psense_summary(hand)
+    pd.testing.assert_frame_equal(got, ref)
+    assert np.all(np.isfinite(got[["prior", "likelihood"]].to_numpy(float)))
+
+
+def test_thinning_applies_to_every_draw_group(toy, toy_nuts):
+    """thin=3 keeps draws 0, 3, 6, ... of each chain in posterior, sample_stats and both log
+    groups (the same draws as the unthinned run of the same seed); the diagnostics in
+    the posterior attributes are those of all draws."""
+    tree, card, _ = toy
+    out = nuts.fit_nuts(tree, card, chains=CHAINS, warmup=WARMUP, draws=DRAWS, thin=3, progress=False, seed=0)
+    _same_draws(out)
+    np.testing.assert_array_equal(out["posterior"]["draw"].values, np.arange(0, DRAWS, 3))
+    np.testing.assert_array_equal(out["posterior"]["pm_eta"].values, toy_nuts["posterior"]["pm_eta"].values[:, ::3])
+    np.testing.assert_allclose(out["log_likelihood"]["eta"].values, toy_nuts["log_likelihood"]["eta"].values[:, ::3],
+                               rtol=0, atol=1e-6)  # other batch shapes: roundoff of obs - pred (~1e-9 of z)
+    np.testing.assert_array_equal(out["sample_stats"]["energy"].values, toy_nuts["sample_stats"]["energy"].values[:, ::3])
+    a, ref = out["posterior"].attrs, toy_nuts["posterior"].attrs
+    assert a["thin"] == 3 and a["draws"] == DRAWS and a["draws_stored"] == -(-DRAWS // 3)
+    for k in ("max_rhat", "min_ess_bulk", "min_ess_tail", "sd_ratio_pm_eta", "n_divergent"):
+        assert a[k] == ref[k], k
+    np.testing.assert_array_equal(out["residuals"]["eta"].values, toy_nuts["residuals"]["eta"].values)
+    card3 = toy_card(nuts={"thin": 3})
+    assert nuts.thinning(card3, 4, 500, 20480) == 3 and nuts.thinning(card, 4, 500, 20480) == 10
+    assert nuts.thinning(card, CHAINS, DRAWS, tree["observed_data"].sizes["obs"]) == 1
+
+
+def test_default_thinning_keeps_the_log_likelihood_within_its_budget():
+    """The default card's ~20480 observations at 4 chains x 500 draws: 655 MB of log
+    likelihood for every draw; the automatic thinning (every 10th) keeps 200 draws, 66 MB."""
+    assert model.loglik_bytes(4 * 500, 20480) == 655_360_000
+    assert model.auto_thin(4, 500, 20480) == 10
+    assert model.loglik_bytes(4 * 50, 20480) <= model.LOGLIK_BYTES < model.loglik_bytes(4 * 56, 20480)
+    assert model.auto_thin(2, 200, 192) == 1 and model.auto_thin(1, 5, 10**9) == 5  # at least a draw per chain
+
+
+def test_psense_summary_flags_a_prior_data_conflict(toy):
+    """A proper-motion prior of 0.01 mas/yr against stars moving ~47 mas/yr (rms): the
+    summary on the NUTS fit says "potential prior-data conflict" for the proper motions
+    (finite prior and likelihood values, not NaN / fine)."""
+    tree, _, _ = toy
+    card = toy_card(priors={"pm": {"scale": 0.01}})
+    out = nuts.fit_nuts(tree, card, chains=CHAINS, warmup=WARMUP, draws=DRAWS, progress=False, seed=1)
+    _same_draws(out)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = az.psense_summary(out, var_names=["pm_eta", "pm_zeta"])
+    assert np.all(np.isfinite(s[["prior", "likelihood"]].to_numpy(float)))
+    assert (s["diagnosis"] == "potential prior-data conflict").mean() > 0.9, s["diagnosis"].value_counts()
+
+
+def test_with_log_groups_aligns_older_files(toy_nuts):
+    """Older files: without log groups they are computed for the posterior draws (equal to
+    the fit's own); with the old first-draws-only log likelihood the posterior,
+    sample_stats and log_prior are restricted to its draws."""
+    from diffastro_bayes.analysis import sensitivity
+
+    assert sensitivity.with_log_groups(toy_nuts) is toy_nuts
+    bare = toy_nuts.copy()
+    del bare["log_likelihood"], bare["log_prior"]
+    filled = sensitivity.with_log_groups(bare)
+    _same_draws(filled)
+    np.testing.assert_allclose(filled["log_likelihood"]["eta"].values, toy_nuts["log_likelihood"]["eta"].values,
+                               rtol=0, atol=1e-6)
+    np.testing.assert_allclose(filled["log_prior"]["pm_eta"].values, toy_nuts["log_prior"]["pm_eta"].values, rtol=1e-12)
+    thinned = sensitivity.with_log_groups(bare, thin=4)
+    _same_draws(thinned)
+    assert thinned["posterior"].sizes["draw"] == DRAWS // 4
+    old = toy_nuts.copy()  # the old layout: log likelihood of the first 50 draws of each chain, draw 0..49
+    old["log_likelihood"] = xr.DataTree(toy_nuts["log_likelihood"].to_dataset().isel(draw=slice(0, 50)))
+    fixed = sensitivity.with_log_groups(old)
+    _same_draws(fixed)
+    assert fixed["posterior"].sizes["draw"] == 50
+    np.testing.assert_array_equal(fixed["posterior"]["eta0"].values, toy_nuts["posterior"]["eta0"].values[:, :50])
 
 
 def test_truth_in_gauge_and_residuals(toy, toy_nuts):
@@ -264,7 +375,7 @@ def test_parallel_chains_on_several_devices(tmp_path):
         print("ok", a["max_rhat"])
     """)
     env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu",
-           "PATH": "/usr/bin:/bin"}
+           "PATH": "/usr/bin:/bin", "DIFFASTRO_JAX_CACHE": os.environ["DIFFASTRO_JAX_CACHE"]}  # conftest's folder
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=900)
     assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-3000:]
 

@@ -5,7 +5,8 @@ prior or the likelihood by ``alpha`` in 0.99..1.01 with Pareto-smoothed importan
 weights and measure how far the posterior moves, as a cumulative Jensen-Shannon
 distance per unit log alpha) directly on a fit file's ``posterior``, ``log_prior`` (one
 variable per latent block, on chain, draw) and ``log_likelihood`` (``eta``, ``zeta`` on
-chain, draw, obs; the first draws only) groups, and summarises it per parameter block:
+chain, draw, obs; on the same chains and draws as the posterior) groups, and summarises it
+per parameter block:
 
 * prior sensitivity >= threshold and likelihood sensitivity < threshold:
   **prior-sensitive** (strong prior / weak likelihood);
@@ -15,8 +16,8 @@ chain, draw, obs; the first draws only) groups, and summarises it per parameter 
 * both below: **weakly informed by both** (e.g. a gauge-fixed combination).
 
 The power-scaling weights are computed on the posterior draws that have a
-``log_likelihood`` (the file keeps the first ones only), so prior and likelihood
-sensitivities use the same draws.  For a MAP fit those are draws from the Laplace
+``log_likelihood`` (all of them in files written now; :func:`with_log_groups` aligns
+older files), so prior and likelihood sensitivities use the same draws.  For a MAP fit those are draws from the Laplace
 approximation; for the plate model, linear to ~1e-6, that is the posterior.
 
 :func:`prior_sweep` refits (MAP) over a grid of card values, by default the scales of
@@ -228,13 +229,46 @@ def psense_blocks(tree: xr.DataTree, threshold: float = THRESHOLD, own_prior: bo
 # --- log groups for older fit files -------------------------------------------------------------
 
 
-def with_log_groups(tree: xr.DataTree, n_loglik: int = 200) -> xr.DataTree:
-    """The fit with ``log_prior`` and ``log_likelihood`` groups, computed from its posterior
-    draws with :func:`model.log_prior_blocks` / :func:`model.pointwise_log_likelihood`
-    when the file predates them (files that have them are returned unchanged)."""
-    if "log_prior" in tree.children and "log_likelihood" in tree.children:
+def _aligned(tree: xr.DataTree) -> bool:
+    """Whether ``log_prior`` and ``log_likelihood`` lie on the posterior's chains and draws."""
+    post = tree["posterior"]
+    return all(g in tree.children and all(np.array_equal(tree[g][d].values, post[d].values) for d in ("chain", "draw"))
+               for g in ("log_prior", "log_likelihood"))
+
+
+def with_log_groups(tree: xr.DataTree, thin: int | None = None) -> xr.DataTree:
+    """The fit with ``log_prior`` and ``log_likelihood`` groups on exactly the posterior's
+    chains and draws (same coordinate values), as fit files written now have them.
+
+    * Groups present and aligned: ``tree`` is returned unchanged.
+    * Groups present but on fewer draws (files written before the groups were aligned
+      kept a log likelihood for the first ``ceil(200 / chains)`` draws of each chain
+      only): ``posterior``, ``sample_stats`` and ``log_prior`` are restricted to the
+      draws that have a log likelihood (by coordinate value).
+    * Groups missing (older files): computed with :func:`model.log_prior_blocks` /
+      :func:`model.pointwise_log_likelihood` for the posterior's draws, thinned first
+      by ``thin`` (every ``thin``-th draw of each chain, in ``posterior`` and
+      ``sample_stats`` too; ``None``: the smallest thinning that keeps the log
+      likelihood within :data:`model.LOGLIK_BYTES`, as a NUTS fit's default ``nuts.thin
+      = 0``).
+    """
+    has = "log_prior" in tree.children and "log_likelihood" in tree.children
+    if has and _aligned(tree):
         return tree
-    import jax
+    draw_groups = [g for g in ("posterior", "sample_stats", "log_prior", "log_likelihood") if g in tree.children]
+    out = tree.copy()
+    if has:  # misaligned (older files): keep the draws every group has
+        sel = {}
+        for d in ("chain", "draw"):
+            common = tree["posterior"][d].values
+            for g in draw_groups:
+                common = np.intersect1d(common, tree[g][d].values)
+            sel[d] = common
+        for g in draw_groups:
+            ds = tree[g].to_dataset().sel(sel)
+            ds.attrs = {**ds.attrs, "aligned_note": "restricted to the draws with a pointwise log likelihood"}
+            out[g] = xr.DataTree(ds)
+        return out
     import jax.numpy as jnp
 
     from diffastro_bayes import solver
@@ -244,22 +278,20 @@ def with_log_groups(tree: xr.DataTree, n_loglik: int = 200) -> xr.DataTree:
     card = fit.recorded_card(tree)
     lay, data = layout_from(tree, card), data_from(tree)
     prior = solver.prior_vectors(card, lay)
-    t_df = card["model"]["student_t_df"] if card["model"]["likelihood"] == "student_t" else None
+    t_df = model.likelihood_df(card)
     post = tree["posterior"].to_dataset()
-    names = [k for k in post.data_vars]
-    C_, D = post.sizes["chain"], post.sizes["draw"]
-    flat = {k: jnp.asarray(post[k].values).reshape((C_ * D,) + post[k].shape[2:]) for k in names}
-    lp = jax.jit(jax.vmap(lambda p: model.log_prior_blocks(p, lay, prior)))(flat)
-    log_prior = xr.Dataset({k: (("chain", "draw"), np.asarray(v).reshape(C_, D)) for k, v in lp.items()},
-                           coords={"chain": post.chain.values, "draw": post.draw.values})
-    n = min(D, -(-n_loglik // C_))
-    sub = {k: jnp.asarray(post[k].values[:, :n]).reshape((C_ * n,) + post[k].shape[2:]) for k in names}
-    ll = jax.lax.map(lambda p: jnp.stack(model.pointwise_log_likelihood(p, data, t_df)), sub, batch_size=25)
-    ll = np.asarray(ll).reshape(C_, n, 2, -1)
-    obs = tree["observed_data"]["obs"].values
-    log_lik = xr.Dataset({"eta": (("chain", "draw", "obs"), ll[:, :, 0]), "zeta": (("chain", "draw", "obs"), ll[:, :, 1])},
-                         coords={"chain": post.chain.values, "draw": post.draw.values[:n], "obs": obs})
-    out = tree.copy()
+    n_obs = tree["observed_data"].sizes["obs"]
+    k = model.auto_thin(post.sizes["chain"], post.sizes["draw"], n_obs) if thin in (None, 0) else int(thin)
+    if k > 1:
+        for g in ("posterior", "sample_stats"):
+            if g in tree.children:
+                ds = tree[g].to_dataset().isel(draw=slice(None, None, k))
+                ds.attrs = {**ds.attrs, "thin_note": f"every {k}-th draw of each chain kept (log groups added later)"}
+                out[g] = xr.DataTree(ds)
+        post = out["posterior"].to_dataset()
+    draws = {name: jnp.asarray(post[name].values) for name in post.data_vars}
+    log_lik, log_prior = model.log_groups(draws, lay, prior, data, t_df, tree["observed_data"]["obs"].values,
+                                          chain=post.chain.values, draw=post.draw.values)
     out["log_prior"] = xr.DataTree(log_prior)
     out["log_likelihood"] = xr.DataTree(log_lik)
     return out

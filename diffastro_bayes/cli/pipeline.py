@@ -50,7 +50,7 @@ def cmd_solve(args):
     sim = io.read_tree(args.input, kinds=("simulation",), command="solve")
     card = cards.load_card(args.card, args.set) if args.card else _recorded(sim, args.set)
     opts = {k: v for k, v in (("chains", args.chains), ("warmup", args.warmup), ("draws", args.draws),
-                              ("preconditioner", args.preconditioner)) if v is not None}
+                              ("preconditioner", args.preconditioner), ("thin", args.thin)) if v is not None}
     t0 = time.perf_counter()
     tree = solve_tree(sim, card, args.method, progress=not args.quiet, nuts_options=opts, seed=args.seed)
     io.write_tree(tree, args.out)
@@ -60,11 +60,11 @@ def cmd_solve(args):
     del fit
 
 
-NUTS_OPTIONS = ("chains", "warmup", "draws", "preconditioner")
+NUTS_OPTIONS = ("chains", "warmup", "draws", "preconditioner", "thin")
 
 
 def _check_nuts_options(args):
-    """``--chains/--warmup/--draws/--preconditioner`` only with ``--method nuts``."""
+    """``--chains/--warmup/--draws/--preconditioner/--thin`` only with ``--method nuts``."""
     from diffastro_bayes.errors import UsageError
 
     given = [f"--{k}" for k in NUTS_OPTIONS if getattr(args, k, None) is not None]
@@ -146,6 +146,10 @@ def add_cli(sub):
     s.add_argument("--draws", type=options.positive_int, default=None, help="NUTS draws per chain (default: card)")
     s.add_argument("--preconditioner", choices=["whitened", "dense_mass", "plain"], default=None,
                    help="NUTS geometry: Laplace-whitened (default), dense mass matrix, or plain NumPyro")
+    s.add_argument("--thin", type=options.nonnegative_int, default=None, metavar="K",
+                   help="NUTS: store every K-th draw of each chain in posterior, sample_stats, log_likelihood and "
+                        "log_prior alike (diagnostics use all draws); 0 = automatic, log_likelihood within 64 MiB "
+                        "(default: card nuts.thin = 0; MAP fits: fewer solver.n_draws instead)")
     s.add_argument("--seed", type=options.seed, default=0, help="seed for posterior draws")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.add_argument("--out", required=True, help="output fit file (.nc)")

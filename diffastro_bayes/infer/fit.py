@@ -372,10 +372,14 @@ def params_dataset(p: dict, lay: Layout, coords: dict, lead: tuple = (), attrs=N
 
 
 def fit_tree(tree: xr.DataTree, res: MapResult, *, n_draws: int | None = None, seed: int = 0) -> xr.DataTree:
-    """The fit file: posterior (Laplace draws), log_likelihood (pointwise, first 200
-    draws only: ``model.LOGLIK_DRAWS``), log_prior (per latent block, every draw),
-    point_estimate, laplace_sd, residuals, observed_data and constant_data copied
-    through, truth in the fit's gauge."""
+    """The fit file: posterior (``n_draws`` Laplace draws, default the card's
+    ``solver.n_draws``, on chain 0), log_likelihood (pointwise) and log_prior (per latent
+    block) for every one of those draws (same chain and draw coordinates as the
+    posterior, so ``arviz.psense_summary`` works on the file as it is; the draws are
+    independent, so fewer ``n_draws`` is what thinning would be: the log likelihood takes
+    ``n_draws x 2 n_obs x 8`` bytes, 165 MB for the default card's ~20500 observations at
+    500 draws), point_estimate, laplace_sd, residuals, observed_data and constant_data
+    copied through, truth in the fit's gauge."""
     lay = res.layout
     coords = _coords(tree, lay)
     n_draws = n_draws or res.card["solver"]["n_draws"]
@@ -397,9 +401,10 @@ def fit_tree(tree: xr.DataTree, res: MapResult, *, n_draws: int | None = None, s
         log_groups,  # numpyro is imported by model.py only
     )
 
-    # log_prior for every draw, pointwise log_likelihood for the first model.LOGLIK_DRAWS (200)
+    # log_prior and pointwise log_likelihood for every posterior draw (same chain, draw coordinates)
     log_lik, log_prior = log_groups({k: np.asarray(v)[None] for k, v in draws.items()}, lay, res.prior, res.data,
-                                    res.t_df, tree["observed_data"]["obs"].values)
+                                    res.t_df, tree["observed_data"]["obs"].values,
+                                    chain=post.chain.values, draw=post.draw.values)
     groups = {"/": xr.Dataset(attrs={**{k: v for k, v in tree.attrs.items()}, "card": cards.dumps(res.card),
                                      "fit_method": "map", "package_version": __version__, KIND_ATTR: "map_fit"}),
               "posterior": post, "log_likelihood": log_lik, "log_prior": log_prior,

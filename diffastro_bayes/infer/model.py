@@ -44,10 +44,30 @@ from diffastro_bayes.plate import (
     unpack,
 )
 
-LOGLIK_DRAWS = 200
-"""At most this many draws (in total over chains: the first ``ceil(200 / chains)`` of each
-chain) get a pointwise ``log_likelihood`` in the fit files: ``2 n_obs`` values per draw
-would otherwise make files of hundreds of MB.  ``log_prior`` covers every draw."""
+LOGLIK_BYTES = 64 * 2**20
+"""Size budget of the pointwise ``log_likelihood`` group (64 MiB): with the default
+``nuts.thin = 0`` a NUTS fit keeps every ``K``-th draw, ``K`` the smallest thinning that
+fits ``chains x ceil(draws / K) x 2 n_obs`` float64 values into this (:func:`auto_thin`).
+The default card (~20500 observations) at 4 chains x 500 draws would otherwise write
+2000 x 2 x 20500 x 8 B = 656 MB of log likelihood alone (K = 10: 200 draws, 66 MB, the
+size the files had before the groups were aligned); the toy and tiny problems keep every
+draw."""
+
+
+def loglik_bytes(n_draws: int, n_obs: int) -> int:
+    """Bytes of a ``log_likelihood`` group (``eta``, ``zeta``, float64) over ``n_draws``
+    draws in total and ``n_obs`` observations."""
+    return int(n_draws) * 2 * int(n_obs) * 8
+
+
+def auto_thin(chains: int, draws: int, n_obs: int, budget: int = LOGLIK_BYTES) -> int:
+    """The smallest thinning ``K >= 1`` that keeps the ``log_likelihood`` of
+    ``chains x ceil(draws / K)`` draws within ``budget`` bytes (at least one draw per
+    chain is always kept)."""
+    for k in range(1, max(int(draws), 1) + 1):
+        if loglik_bytes(chains * -(-draws // k), n_obs) <= budget:
+            return k
+    return max(int(draws), 1)
 
 
 class ElementPrior(dist.Distribution):
@@ -219,20 +239,22 @@ def _log_lik_draws(p, data, t_df):
 
 
 def log_groups(draws: dict, lay: Layout, prior: solver.PriorVec, data: PlateData, t_df, obs,
-               n_loglik: int = LOGLIK_DRAWS):
-    """The ``log_likelihood`` and ``log_prior`` groups of a fit file.
+               chain=None, draw=None):
+    """The ``log_likelihood`` and ``log_prior`` groups of a fit file, for every draw given.
 
     Parameters
     ----------
     draws : dict
-        Named parameter draws as from :func:`plate.unpack`, leading dims (chain, draw).
+        Named parameter draws as from :func:`plate.unpack`, leading dims (chain, draw):
+        the draws the file's ``posterior`` holds (after any thinning), so that the three
+        groups lie on the same chains and draws.
     lay, prior, data, t_df
         The problem (``t_df``: Student-t likelihood df or None).
     obs : array
         The ``obs`` coordinate.
-    n_loglik : int
-        Draws (over all chains) that get a pointwise log likelihood: the first
-        ``ceil(n_loglik / chains)`` of each chain.
+    chain, draw : array, optional
+        The posterior's ``chain`` and ``draw`` coordinates (default ``0..C-1``, ``0..D-1``);
+        both groups get exactly these.
 
     Returns
     -------
@@ -242,16 +264,17 @@ def log_groups(draws: dict, lay: Layout, prior: solver.PriorVec, data: PlateData
         One variable per latent block on (chain, draw).
     """
     C, D = next(iter(draws.values())).shape[:2]
+    cd = {"chain": np.arange(C) if chain is None else np.asarray(chain),
+          "draw": np.arange(D) if draw is None else np.asarray(draw)}
+    if cd["chain"].shape != (C,) or cd["draw"].shape != (D,):
+        raise ValueError(f"chain/draw coordinates {cd['chain'].shape}, {cd['draw'].shape} do not match draws ({C}, {D})")
     flat = {k: jnp.asarray(v).reshape((C * D,) + v.shape[2:]) for k, v in draws.items()}
     lp = _log_prior_draws(flat, lay, prior)
-    cd = {"chain": np.arange(C), "draw": np.arange(D)}
     log_prior = xr.Dataset({k: (("chain", "draw"), np.asarray(v).reshape(C, D)) for k, v in lp.items()}, coords=cd,
                            attrs={"note": "log prior density of each latent block (plate blocks: frames 1..)"})
-    n = min(D, -(-n_loglik // C))
-    sub = {k: jnp.asarray(np.asarray(v)[:, :n]).reshape((C * n,) + v.shape[2:]) for k, v in draws.items()}
-    ll = np.asarray(_log_lik_draws(sub, data, t_df)).reshape(C, n, 2, -1)
+    ll = np.asarray(_log_lik_draws(flat, data, t_df)).reshape(C, D, 2, -1)
     dims = ("chain", "draw", "obs")
     log_lik = xr.Dataset({"eta": (dims, ll[:, :, 0]), "zeta": (dims, ll[:, :, 1])},
-                         coords={"chain": np.arange(C), "draw": np.arange(n), "obs": np.asarray(obs)},
-                         attrs={"note": f"first {n} of {D} draws of each chain (file size; see model.LOGLIK_DRAWS)"})
+                         coords={**cd, "obs": np.asarray(obs)},
+                         attrs={"note": "pointwise log likelihood of every posterior draw (same chain, draw as posterior)"})
     return log_lik, log_prior

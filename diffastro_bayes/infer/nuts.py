@@ -49,8 +49,18 @@ from diffastro_bayes.infer import fit, model
 from diffastro_bayes.io.trees import KIND_ATTR
 from diffastro_bayes.plate import Layout, residuals, unpack
 
-LOGLIK_DRAWS = model.LOGLIK_DRAWS
-"""Draws (over all chains) with a pointwise ``log_likelihood`` in the fit files."""
+LOGLIK_BYTES = model.LOGLIK_BYTES
+"""Size budget of the ``log_likelihood`` group that sets the default thinning (``nuts.thin = 0``)."""
+
+
+def thinning(card: dict, chains: int, draws: int, n_obs: int, thin: int | None = None) -> int:
+    """The thinning ``K`` of a NUTS fit file: ``thin`` if given, else the card's
+    ``nuts.thin``; 0 means automatic (:func:`model.auto_thin`: the smallest ``K`` that keeps
+    the ``log_likelihood`` group within :data:`LOGLIK_BYTES`)."""
+    k = card["nuts"]["thin"] if thin is None else int(thin)
+    if k < 0:
+        raise errors.CardError(f"the thinning must be 0 (automatic) or a positive integer, got {k}")
+    return model.auto_thin(chains, draws, n_obs) if k == 0 else k
 
 # --- the constrained, whitened parameterisation ---------------------------------------------------
 
@@ -266,7 +276,8 @@ def get_sampler(lay: Layout, card: dict, preconditioner: str, chains: int, warmu
     """A cached :class:`Sampler`: its compiled code (which depends on the shapes, the card,
     the warm-up and draw counts, not on the number of chains) is reused by later fits;
     the last 4 are kept."""
-    key = (lay, cards.dumps(card), preconditioner, chain_method(chains), warmup, draws)
+    run_card = {**card, "nuts": {k: v for k, v in card["nuts"].items() if k != "thin"}}  # thinning: after sampling
+    key = (lay, cards.dumps(run_card), preconditioner, chain_method(chains), warmup, draws)
     if key not in _SAMPLERS:
         while len(_SAMPLERS) >= 4:
             _SAMPLERS.pop(next(iter(_SAMPLERS)))
@@ -362,7 +373,8 @@ def format_diagnostics(attrs: dict) -> str:
     """The diagnostics stored in a NUTS fit's posterior attributes, as text."""
     lines = [f"NUTS ({attrs['preconditioner']}, {attrs['chains']} chains x {attrs['draws']} draws, "
              f"{attrs['warmup']} warm-up): {attrs['n_divergent']} divergences, mean tree depth "
-             f"{attrs['mean_tree_depth']:.1f}, sampling {attrs['sampling_s']:.1f} s",
+             f"{attrs['mean_tree_depth']:.1f}, sampling {attrs['sampling_s']:.1f} s"
+             + (f"; every {attrs['thin']}-th draw stored (diagnostics on all draws)" if attrs.get("thin", 1) > 1 else ""),
              f"  max R-hat {attrs['max_rhat']:.4f} ({attrs['max_rhat_param']})",
              f"  min bulk ESS {attrs['min_ess_bulk']:.0f} ({attrs['min_ess_bulk_param']}); "
              f"min tail ESS {attrs['min_ess_tail']:.0f} ({attrs['min_ess_tail_param']})",
@@ -386,7 +398,7 @@ def _sample_stats(extra: dict) -> xr.Dataset:
 
 
 def fit_nuts(sim_tree: xr.DataTree, card: dict, *, chains=None, warmup=None, draws=None, preconditioner=None,
-             progress: bool = True, seed: int = 0) -> xr.DataTree:
+             thin=None, progress: bool = True, seed: int = 0) -> xr.DataTree:
     """Sample the plate model's posterior with NUTS; returns the fit DataTree.
 
     Parameters
@@ -395,8 +407,17 @@ def fit_nuts(sim_tree: xr.DataTree, card: dict, *, chains=None, warmup=None, dra
         Observation file (``observed_data``, ``constant_data``; ``truth`` is only
         copied, in the fit's gauge).
     card : dict
-        Model card; ``chains``, ``warmup``, ``draws``, ``preconditioner`` default to its
-        ``[nuts]`` section.
+        Model card; ``chains``, ``warmup``, ``draws``, ``preconditioner``, ``thin`` default
+        to its ``[nuts]`` section.
+    thin : int, optional
+        Keep every ``thin``-th draw of each chain (draws ``0, K, 2K, ...``, their original
+        indices as the ``draw`` coordinate) in *every* draw group of the file alike:
+        ``posterior``, ``sample_stats``, ``log_likelihood``, ``log_prior`` lie on the same
+        chains and draws, so ``arviz.psense_summary`` works on the file as it is.  0 (the
+        card's default ``nuts.thin = 0``): automatic, the smallest thinning that keeps the
+        pointwise ``log_likelihood`` within :data:`LOGLIK_BYTES` (64 MiB; the default card's
+        ~20500 observations at 4 x 500 draws: ``K = 10``, 200 draws, 66 MB instead of
+        656 MB; small problems keep every draw).  1: every draw.
     progress : bool
         Progress bars and the printed diagnostics.
     seed : int
@@ -409,6 +430,9 @@ def fit_nuts(sim_tree: xr.DataTree, card: dict, *, chains=None, warmup=None, dra
     maximum (folded) R-hat ~1.015 even for an exactly Gaussian target, and 4 x 1000 draws
     ~1.007.  For ``max R-hat <= 1.01`` use ``draws >= 1000``.
 
+    The convergence diagnostics (R-hat, ESS, divergences, tree depth, NUTS / Laplace sd)
+    and the posterior-mean residuals are computed on all draws, before thinning.
+
     Returns
     -------
     DataTree
@@ -417,9 +441,9 @@ def fit_nuts(sim_tree: xr.DataTree, card: dict, *, chains=None, warmup=None, dra
         parameter, ``n_divergent``, ``sd_ratio_<block>`` = median over the block of NUTS
         sd / Laplace sd and ``sd_ratio_range_<block>``), ``sample_stats`` (diverging,
         tree_depth, n_steps, energy, step_size, acceptance_rate, lp), ``log_likelihood``
-        (``eta``, ``zeta`` on chain, draw, obs; first draws only, see
-        :data:`model.LOGLIK_DRAWS`), ``log_prior`` (one variable per latent block, on chain,
-        draw), ``point_estimate`` (the MAP), ``laplace_sd``, ``residuals`` (observed minus
+        (``eta``, ``zeta`` on chain, draw, obs), ``log_prior`` (one variable per latent
+        block, on chain, draw) -- these four on the same (thinned) chains and draws; the
+        posterior attributes ``thin`` (K) and ``draws`` (per chain, before thinning) --, ``point_estimate`` (the MAP), ``laplace_sd``, ``residuals`` (observed minus
         the prediction at the posterior mean), ``observed_data``, ``constant_data`` and
         ``truth`` (in the fit's gauge) when the input has one.
     """
@@ -439,17 +463,20 @@ def fit_nuts(sim_tree: xr.DataTree, card: dict, *, chains=None, warmup=None, dra
     lay = res.layout
     sampler = get_sampler(lay, run_card, pre, chains, warmup, draws)
     sampler.progress = progress
+    k = thinning(run_card, chains, draws, sim_tree["observed_data"].sizes["obs"], thin)
     theta, extra, times = sampler.run(res, seed)
     post_p = unpack_draws(lay, theta)
     return _tree(sim_tree, res, run_card, post_p, extra, {**times, "map_s": t_map}, pre, chains, warmup, draws,
-                 sampler.method, progress)
+                 sampler.method, progress, thin=k)
 
 
-def _tree(sim_tree, res, card, post_p, extra, times, pre, chains, warmup, draws, method, verbose):
+def _tree(sim_tree, res, card, post_p, extra, times, pre, chains, warmup, draws, method, verbose, thin=1):
+    """The NUTS fit tree; diagnostics on all draws, then every draw group thinned by ``thin``."""
     lay = res.layout
     coords = fit._coords(sim_tree, lay)
     post = fit.params_dataset(post_p, lay, coords, ("chain", "draw"))
     stats = _sample_stats(extra)
+    n_kept = post.sizes["draw"]
     gauge_desc = "; ".join(res.constraints.names) if res.constraints.names else "none (prior-only regularisation)"
     attrs = {"method": "nuts", "inference_library": f"numpyro {numpyro.__version__} NUTS", "preconditioner": pre,
              "chains": chains, "warmup": warmup, "draws": draws, "chain_method": method,
@@ -457,12 +484,19 @@ def _tree(sim_tree, res, card, post_p, extra, times, pre, chains, warmup, draws,
              "likelihood": card["model"]["likelihood"], "n_divergent": int(stats["diverging"].sum()),
              "mean_tree_depth": float(stats["tree_depth"].mean()), "mean_step_size": float(stats["step_size"].mean()),
              **{k: float(v) for k, v in times.items()}}
-    attrs.update(diagnostics(post, res.sd()))
+    attrs.update(diagnostics(post, res.sd()))  # on all draws, before thinning
+    thin = max(int(thin), 1)
+    attrs.update({"thin": thin, "draws_stored": -(-n_kept // thin),
+                  "thin_note": f"every {thin}-th draw of each chain stored in posterior, sample_stats, log_likelihood "
+                               "and log_prior alike; diagnostics computed on all draws before thinning"})
+    mean_p = {k: jnp.asarray(v.mean(axis=(0, 1))) for k, v in post_p.items()}  # all draws
+    keep = slice(None, None, thin)
+    post, stats = post.isel(draw=keep), stats.isel(draw=keep)
     post.attrs.update(attrs)
-    stats.attrs.update({k: attrs[k] for k in ("preconditioner", "n_divergent", "mean_tree_depth")})
-    log_lik, log_prior = model.log_groups(post_p, lay, res.prior, res.data, res.t_df,
-                                          sim_tree["observed_data"]["obs"].values)
-    mean_p = {k: jnp.asarray(v.mean(axis=(0, 1))) for k, v in post_p.items()}
+    stats.attrs.update({k: attrs[k] for k in ("preconditioner", "n_divergent", "mean_tree_depth", "thin")})
+    log_lik, log_prior = model.log_groups({k: v[:, keep] for k, v in post_p.items()}, lay, res.prior, res.data,
+                                          res.t_df, sim_tree["observed_data"]["obs"].values,
+                                          chain=post.chain.values, draw=post.draw.values)
     re, rz = residuals(mean_p, res.data)
     obs = sim_tree["observed_data"]["obs"].values
     resid = xr.Dataset({"eta": xr.Variable("obs", np.asarray(re), {"units": "rad", "long_name": "observed - posterior-mean fit"}),

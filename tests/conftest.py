@@ -2,12 +2,23 @@
 
 from __future__ import annotations
 
-import jax
+import atexit
+import os
+import shutil
+import tempfile
+
+# JAX's persistent compilation cache (diffastro_bayes turns it on): never the user's own
+# ~/.cache during the tests, but a folder of this session (subprocesses inherit it)
+_JAX_CACHE = tempfile.mkdtemp(prefix="diffastro-test-jax-cache-")
+os.environ["DIFFASTRO_JAX_CACHE"] = _JAX_CACHE
+atexit.register(shutil.rmtree, _JAX_CACHE, True)
+
+import jax  # noqa: E402
 import pytest
 
-import diffastro_bayes  # noqa: F401  (switches JAX to float64)
-from diffastro_bayes import cards, simulate
-from diffastro_bayes.infer import fit
+import diffastro_bayes  # noqa: E402, F401  (switches JAX to float64)
+from diffastro_bayes import cards, simulate  # noqa: E402
+from diffastro_bayes.infer import fit  # noqa: E402
 
 SMALL = {"scan": {"n_transits": 4}, "scenario": {"gmag_max": 15.0}}
 """A reduced full-model scenario: 4 transits (32 frames), G < 15 (~150 stars)."""

@@ -55,11 +55,19 @@ def build_parser(command: str | None = "*") -> argparse.ArgumentParser:
                "Any card entry can be overridden with --set key=value (e.g. --set scan.n_transits=4). "
                "'diffastro COMMAND --help' explains each command.")
     p.add_argument("--version", action="version", version=f"diffastro {_version()}")
+    p.add_argument("--no-jax-cache", action="store_true",
+                   help="do not use JAX's persistent compilation cache (default: on, in "
+                        "$XDG_CACHE_HOME/diffastro_bayes/jax or ~/.cache/diffastro_bayes/jax, so that a repeated "
+                        "command skips most compilation; DIFFASTRO_JAX_CACHE=0 turns it off, "
+                        "DIFFASTRO_JAX_CACHE=FOLDER moves it)")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     modules = sorted({m for m, _ in COMMANDS.values()}) if command == "*" else (
         [COMMANDS[command][0]] if command in COMMANDS else [])
     for m in modules:
         importlib.import_module(f"diffastro_bayes.cli.{m}").add_cli(sub)
+    for sp in sub.choices.values():  # also after the command: diffastro solve ... --no-jax-cache
+        sp.add_argument("--no-jax-cache", action="store_true", default=argparse.SUPPRESS,
+                        help="do not use JAX's persistent compilation cache (see diffastro --help)")
     for name, (_, help_) in COMMANDS.items():
         if name not in sub.choices:
             sub.add_parser(name, help=help_, add_help=False)
@@ -70,6 +78,10 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(_command_in(argv))
     args = parser.parse_args(argv)
+    if args.no_jax_cache:  # before any command imports JAX
+        import diffastro_bayes
+
+        diffastro_bayes.configure_jax_cache(False)
     from diffastro_bayes import errors
 
     try:

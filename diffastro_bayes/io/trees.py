@@ -28,13 +28,39 @@ from diffastro_bayes.io.atomic import check_output_path, one_line, write_bytes
 from diffastro_bayes.physics.constants import AS2RAD, CCD_AC_PIXELS, CCD_ROW_GAP_AS, N_CCD_ROWS, PIXEL_AC_RAD, UAS2RAD
 
 
+ZLIB = {"zlib": True, "complevel": 1, "shuffle": True}
+"""netCDF compression of every numeric array of at least :data:`ZLIB_MIN_BYTES`: zlib
+level 1 after HDF5's byte shuffle, lossless (float64 values come back bit for bit).
+Measured on a default-card simulation (20672 observations) and its MAP fit (README,
+"Repeat commands and file sizes"): the simulation 5.25 -> 2.15 MB (integer labels and
+sigmas ~100x, angles and effects 10-70 %), written faster (0.75 -> 0.28 s); the fit
+180 -> 143 MB (the pointwise log likelihood, ~90 % of it, by 21 %), written in 3.0
+instead of 0.6 s; levels 4 and 6 save under 1 % more and take longer."""
+ZLIB_MIN_BYTES = 4096
+"""Smaller arrays are stored as they are (a compressed chunk's overhead is not worth it)."""
+
+
+def compression(tree: xr.DataTree) -> dict:
+    """The ``encoding`` for :meth:`DataTree.to_netcdf`: :data:`ZLIB` for each numeric
+    (integer or float) array of at least :data:`ZLIB_MIN_BYTES`, per group path."""
+    enc = {}
+    for node in tree.subtree:
+        group = {name: dict(ZLIB) for name, v in node.to_dataset(inherit=node is tree).variables.items()
+                 if v.ndim and v.dtype.kind in "fiu" and v.nbytes >= ZLIB_MIN_BYTES}
+        if group:
+            enc[node.path] = group
+    return enc
+
+
 def write_tree(tree: xr.DataTree, path: str | os.PathLike) -> Path:
     """Write ``tree`` to netCDF atomically: a temporary file in the target directory,
-    then ``os.replace``.  An existing file is only ever replaced by a complete new one."""
+    then ``os.replace``.  An existing file is only ever replaced by a complete new one.
+    Numeric arrays are zlib-compressed, losslessly (:data:`ZLIB`)."""
     # serialised in memory, then written by plain os.write (see io.atomic): a full disk is
     # an OSError from Python, not a failure inside HDF5
     check_output_path(path)
-    return write_bytes(path, tree.to_netcdf(None, engine="h5netcdf", invalid_netcdf=False))
+    return write_bytes(path, tree.to_netcdf(None, engine="h5netcdf", invalid_netcdf=False,
+                                            encoding=compression(tree)))
 
 
 def read_tree(path: str | os.PathLike, kinds=None, command: str | None = None) -> xr.DataTree:

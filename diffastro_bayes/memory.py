@@ -90,8 +90,32 @@ MAP_GG_COPIES = 20.0
 """Dense G x G copies (normal matrix, reduction, gauge analysis, factorisation, covariance)."""
 MAP_B_COPIES = 4.0
 """Copies of the star-global block (src x ns x G)."""
-LOGLIK_DRAWS = 200
-"""Draws with a pointwise log-likelihood (``infer.model.LOGLIK_DRAWS``)."""
+LOGLIK_BYTES = 64 * 2**20
+"""Size budget of the pointwise ``log_likelihood`` group (64 MiB): with the default
+``nuts.thin = 0`` a NUTS fit keeps every ``K``-th draw, ``K`` the smallest thinning that
+fits ``chains x ceil(draws / K) x 2 n_obs`` float64 values into this (:func:`auto_thin`).
+The default card (~20500 observations) at 4 chains x 500 draws would otherwise write
+2000 x 2 x 20500 x 8 B = 656 MB of log likelihood alone (K = 10: 200 draws, 66 MB, the
+size the files had before the groups were aligned); the toy and tiny problems keep every
+draw."""
+
+
+def loglik_bytes(n_draws: int, n_obs: int) -> int:
+    """Bytes of a ``log_likelihood`` group (``eta``, ``zeta``, float64) over ``n_draws``
+    draws in total and ``n_obs`` observations."""
+    return int(n_draws) * 2 * int(n_obs) * 8
+
+
+def auto_thin(chains: int, draws: int, n_obs: int, budget: int = LOGLIK_BYTES) -> int:
+    """The smallest thinning ``K >= 1`` that keeps the ``log_likelihood`` of
+    ``chains x ceil(draws / K)`` draws within ``budget`` bytes (at least one draw per
+    chain is always kept)."""
+    for k in range(1, max(int(draws), 1) + 1):
+        if loglik_bytes(chains * -(-draws // k), n_obs) <= budget:
+            return k
+    return max(int(draws), 1)
+
+
 LOGLIK_COPIES = 2.0
 DRAW_COPIES = 3.0
 FIT_FIXED = 150 * MB
@@ -177,7 +201,7 @@ def estimate_map(n_stars: int, n_frames: int, n_global: int, n_draws: int = 0, *
     hint = "use fewer stars or frames"
     what = f"the MAP fit of {_n(n_stars)} stars x {n_frames} frames"
     if n_draws:
-        ll = LOGLIK_COPIES * min(LOGLIK_DRAWS, n_draws) * n_obs * 2 * 8.0
+        ll = LOGLIK_COPIES * loglik_bytes(n_draws, n_obs)  # every Laplace draw has a log likelihood
         draws = DRAW_COPIES * float(n_draws) * n_par * 8.0
         parts.update({"fit file": FIT_FIXED, "log-likelihood": ll, "Laplace draws": draws,
                       "file in memory": WRITE_COPIES * (ll / LOGLIK_COPIES + draws / DRAW_COPIES)})
@@ -187,14 +211,15 @@ def estimate_map(n_stars: int, n_frames: int, n_global: int, n_draws: int = 0, *
 
 
 def estimate_nuts(n_stars: int, n_frames: int, n_global: int, chains: int, draws: int, *,
-                  n_obs: float | None = None, n_params_star: int = 4, dense: bool = True) -> Estimate:
+                  n_obs: float | None = None, n_params_star: int = 4, dense: bool = True, thin: int = 0) -> Estimate:
     """NUTS: the MAP start, the samples, the pointwise log-likelihood and (``dense``) the
     dense preconditioner."""
     n_obs = float(n_stars) * float(n_frames) if n_obs is None else float(n_obs)
     n_par = _sizes(n_stars, n_params_star, n_global)
     base = estimate_map(n_stars, n_frames, n_global, 0, n_obs=n_obs, n_params_star=n_params_star)
     samples = DRAW_COPIES * float(chains) * float(draws) * n_par * 8.0
-    ll = LOGLIK_COPIES * float(chains) * min(LOGLIK_DRAWS, draws) * n_obs * 2 * 8.0
+    k = thin or auto_thin(chains, draws, int(n_obs))  # the stored draws carry the log likelihood
+    ll = LOGLIK_COPIES * loglik_bytes(chains * -(-int(draws) // k), n_obs)
     parts = {**base.parts, "samples": samples, "log-likelihood": ll,
              "file in memory": WRITE_COPIES * (samples / DRAW_COPIES + ll / LOGLIK_COPIES)}
     if dense:

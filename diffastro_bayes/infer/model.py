@@ -44,10 +44,7 @@ from diffastro_bayes.plate import (
     unpack,
 )
 
-LOGLIK_DRAWS = 200
-"""At most this many draws (in total over chains: the first ``ceil(200 / chains)`` of each
-chain) get a pointwise ``log_likelihood`` in the fit files: ``2 n_obs`` values per draw
-would otherwise make files of hundreds of MB.  ``log_prior`` covers every draw."""
+from diffastro_bayes.memory import LOGLIK_BYTES, auto_thin, loglik_bytes  # noqa: E402,F401  (sizes live with the memory guard)
 
 
 class ElementPrior(dist.Distribution):
@@ -218,20 +215,22 @@ def _log_lik_draws(p, data, t_df):
 
 
 def log_groups(draws: dict, lay: Layout, prior: solver.PriorVec, data: PlateData, t_df, obs,
-               n_loglik: int = LOGLIK_DRAWS):
-    """The ``log_likelihood`` and ``log_prior`` groups of a fit file.
+               chain=None, draw=None):
+    """The ``log_likelihood`` and ``log_prior`` groups of a fit file, for every draw given.
 
     Parameters
     ----------
     draws : dict
-        Named parameter draws as from :func:`plate.unpack`, leading dims (chain, draw).
+        Named parameter draws as from :func:`plate.unpack`, leading dims (chain, draw):
+        the draws the file's ``posterior`` holds (after any thinning), so that the three
+        groups lie on the same chains and draws.
     lay, prior, data, t_df
         The problem (``t_df``: Student-t likelihood df or None).
     obs : array
         The ``obs`` coordinate.
-    n_loglik : int
-        Draws (over all chains) that get a pointwise log likelihood: the first
-        ``ceil(n_loglik / chains)`` of each chain.
+    chain, draw : array, optional
+        The posterior's ``chain`` and ``draw`` coordinates (default ``0..C-1``, ``0..D-1``);
+        both groups get exactly these.
 
     Returns
     -------
@@ -241,16 +240,17 @@ def log_groups(draws: dict, lay: Layout, prior: solver.PriorVec, data: PlateData
         One variable per latent block on (chain, draw).
     """
     C, D = next(iter(draws.values())).shape[:2]
+    cd = {"chain": np.arange(C) if chain is None else np.asarray(chain),
+          "draw": np.arange(D) if draw is None else np.asarray(draw)}
+    if cd["chain"].shape != (C,) or cd["draw"].shape != (D,):
+        raise ValueError(f"chain/draw coordinates {cd['chain'].shape}, {cd['draw'].shape} do not match draws ({C}, {D})")
     flat = {k: jnp.asarray(v).reshape((C * D,) + v.shape[2:]) for k, v in draws.items()}
     lp = _log_prior_draws(flat, lay, prior)
-    cd = {"chain": np.arange(C), "draw": np.arange(D)}
     log_prior = xr.Dataset({k: (("chain", "draw"), np.asarray(v).reshape(C, D)) for k, v in lp.items()}, coords=cd,
                            attrs={"note": "log prior density of each latent block (plate blocks: frames 1..)"})
-    n = min(D, -(-n_loglik // C))
-    sub = {k: jnp.asarray(np.asarray(v)[:, :n]).reshape((C * n,) + v.shape[2:]) for k, v in draws.items()}
-    ll = np.asarray(_log_lik_draws(sub, data, t_df)).reshape(C, n, 2, -1)
+    ll = np.asarray(_log_lik_draws(flat, data, t_df)).reshape(C, D, 2, -1)
     dims = ("chain", "draw", "obs")
     log_lik = xr.Dataset({"eta": (dims, ll[:, :, 0]), "zeta": (dims, ll[:, :, 1])},
-                         coords={"chain": np.arange(C), "draw": np.arange(n), "obs": np.asarray(obs)},
-                         attrs={"note": f"first {n} of {D} draws of each chain (file size; see model.LOGLIK_DRAWS)"})
+                         coords={**cd, "obs": np.asarray(obs)},
+                         attrs={"note": "pointwise log likelihood of every posterior draw (same chain, draw as posterior)"})
     return log_lik, log_prior

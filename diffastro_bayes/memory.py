@@ -206,7 +206,8 @@ def estimate_map(n_stars: int, n_frames: int, n_global: int, n_draws: int = 0, *
         parts.update({"fit file": FIT_FIXED, "log-likelihood": ll, "Laplace draws": draws,
                       "file in memory": WRITE_COPIES * (ll / LOGLIK_COPIES + draws / DRAW_COPIES)})
         what += f" with {_n(n_draws)} Laplace draws"
-        hint = "lower solver.n_draws" if draws > 0.5 * sum(parts.values()) else hint
+        per_draw = ll + draws + parts["file in memory"]  # what grows with the number of draws
+        hint = "lower solver.n_draws" if per_draw > 0.5 * sum(parts.values()) else hint
     return Estimate(what, parts, hint)
 
 
@@ -224,7 +225,8 @@ def estimate_nuts(n_stars: int, n_frames: int, n_global: int, chains: int, draws
              "file in memory": WRITE_COPIES * (samples / DRAW_COPIES + ll / LOGLIK_COPIES)}
     if dense:
         parts["dense preconditioner"] = DENSE_COPIES * 8.0 * n_par ** 2
-    hint = "lower nuts.draws or nuts.chains" if samples > 0.5 * sum(parts.values()) else (
+    grows = samples + ll + parts["file in memory"]  # what grows with chains x draws
+    hint = "lower nuts.draws or nuts.chains" if grows > 0.5 * sum(parts.values()) else (
         "use nuts.preconditioner = 'plain' or fewer stars" if dense and parts["dense preconditioner"]
         > 0.5 * sum(parts.values()) else "use fewer stars or frames")
     return Estimate(f"NUTS on {_n(n_stars)} stars x {n_frames} frames ({chains} chains x {_n(draws)} draws)",

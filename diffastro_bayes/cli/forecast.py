@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from diffastro_bayes.cli import options
+from diffastro_bayes.cli.main import COMMANDS
 
 
 def cmd_forecast(args):
@@ -34,7 +35,7 @@ def cmd_forecast(args):
 
 
 def add_cli(sub):
-    s = sub.add_parser("forecast", help="Fisher forecast of posterior sd and stability for a card (no fit)",
+    s = sub.add_parser("forecast", help=COMMANDS["forecast"][1],
                        description="Predict the Laplace posterior sd of every parameter block and the residual "
                                    "std / stability per G bin from the Jacobian of the plate model at the card's "
                                    "simulated geometry (no fit, no sampling, no truth), with the rule-of-thumb counts.")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 
 from diffastro_bayes.cli import options
+from diffastro_bayes.cli.main import COMMANDS
 
 
 def _card(args, card_arg="card"):
@@ -112,7 +113,7 @@ def card_opts(sp, positional=True):
 
 
 def add_cli(sub):
-    s = sub.add_parser("simulate", help="simulate observations for a card", description=
+    s = sub.add_parser("simulate", help=COMMANDS["simulate"][1], description=
                        "Simulate 24 h of EPSL observations (AL/AC field angles) for a card and write a netCDF "
                        "DataTree with observed_data, constant_data and truth groups.")
     card_opts(s)
@@ -120,7 +121,7 @@ def add_cli(sub):
     s.add_argument("--out", required=True, help="output file (.nc)")
     s.set_defaults(func=cmd_simulate)
 
-    s = sub.add_parser("solve", help="fit the plate model to an observation file", description=
+    s = sub.add_parser("solve", help=COMMANDS["solve"][1], description=
                        "Fit the overlapping-frame plate model (Eq. 6) by MAP with Laplace uncertainties, or "
                        "sample it with NUTS. The card defaults to the one recorded in the input file.")
     s.add_argument("input", help="observation file from 'diffastro simulate'")
@@ -141,7 +142,7 @@ def add_cli(sub):
     s.add_argument("--out", required=True, help="output fit file (.nc)")
     s.set_defaults(func=cmd_solve)
 
-    s = sub.add_parser("run", help="simulate + MAP solve + stability summary", description=
+    s = sub.add_parser("run", help=COMMANDS["run"][1], description=
                        "Simulate a card, solve it by MAP and print the residual std per G bin against the "
                        "input sigma (AL and AC). Writes sim.nc, fit.nc and stability.csv into --out.")
     card_opts(s)

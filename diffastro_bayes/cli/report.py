@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 from diffastro_bayes.cli import options
+from diffastro_bayes.cli.main import COMMANDS
 
 # --- command line ----------------------------------------------------------------------------------
 
@@ -66,7 +67,7 @@ def cmd_paper(args):
 def add_cli(sub):
     from diffastro_bayes.report.paper import PAPER_SEED
 
-    s = sub.add_parser("report", help="stability table, paper-style figures and index.html for fit files",
+    s = sub.add_parser("report", help=COMMANDS["report"][1],
                        description="Write stability.csv (residual std per G bin vs input sigma, AL and AC), the "
                                    "figures of Abbas et al. (2017) Figs. 3-7 as PNG and a one-page index.html "
                                    "for one or more fit files (several fits are overlaid in Figs. 5 and 7).")
@@ -75,7 +76,7 @@ def add_cli(sub):
     s.add_argument("--label", action="append", help="legend label per fit, in order (default: card names)")
     s.set_defaults(func=cmd_report)
 
-    s = sub.add_parser("paper", help="run the paper's experiments and compare with its findings",
+    s = sub.add_parser("paper", help=COMMANDS["paper"][1],
                        description="Simulate and MAP-solve the paper's cards (perfect, linear_pm, full at G < 13..16) "
                                    "and write our numbers next to the paper's findings (paper.md, paper_findings.csv, "
                                    "paper_runs.csv) with the figures. An under-determined card (the full model at "

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 
 from diffastro_bayes.cli import options
+from diffastro_bayes.cli.main import COMMANDS
 
 
 def cmd_sbc(args):
@@ -27,7 +28,7 @@ def cmd_sbc(args):
 
 def add_cli(sub):
     """Add ``diffastro sbc`` to the CLI."""
-    s = sub.add_parser("sbc", help="simulation-based calibration of the posterior", description=
+    s = sub.add_parser("sbc", help=COMMANDS["sbc"][1], description=
                        "Simulation-based calibration: draw truths from the card's priors (on the gauge surface), "
                        "simulate data with the plate model on one simulated observation geometry, fit (MAP + "
                        "whitened NUTS), and test the ranks of the truths within the posterior draws for uniformity "

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from diffastro_bayes.cli import options
+from diffastro_bayes.cli.main import COMMANDS
 
 # --- command line ------------------------------------------------------------------------------------
 
@@ -66,7 +67,7 @@ def cmd_sensitivity(args):
 def add_cli(sub):
     from diffastro_bayes.analysis.sensitivity import N_NOISE, THRESHOLD
 
-    s = sub.add_parser("sensitivity", help="power-scaling prior/likelihood sensitivity of a fit; prior-scale sweeps",
+    s = sub.add_parser("sensitivity", help=COMMANDS["sensitivity"][1],
                        description="Power-scaling sensitivity (arviz_stats.psense) of every parameter block of a fit "
                                    "file: prior-sensitive, likelihood-dominated or in conflict. With --sweep, refit "
                                    "the file's observations over prior scales and tabulate the shift of the "

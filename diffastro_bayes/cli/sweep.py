@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 
 from diffastro_bayes.cli import options
+from diffastro_bayes.cli.main import COMMANDS
 
 # --- command line ---------------------------------------------------------------------------------
 
@@ -51,8 +52,7 @@ def cmd_sweep(args):
 
 
 def add_cli(subparsers):
-    s = subparsers.add_parser(
-        "sweep", help="many seeds or prior settings through one vmapped MAP (optionally on Dask)",
+    s = subparsers.add_parser("sweep", help=COMMANDS["sweep"][1],
         description="Solve many noise realisations (--seeds) and/or prior settings (--prior) of one scenario "
                     "with one jitted, vmapped MAP + Laplace solve, in this process or on a Dask cluster "
                     "(--dask: a LocalCluster; --scheduler ADDRESS: a running one). The catalogue, calibration "

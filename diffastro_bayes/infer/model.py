@@ -35,6 +35,7 @@ from numpyro.distributions import constraints
 from numpyro.infer.util import log_density
 
 from diffastro_bayes import cards, solver
+from diffastro_bayes.memory import LOGLIK_BYTES, auto_thin, loglik_bytes  # noqa: F401  (sizes live with the memory guard)
 from diffastro_bayes.plate import (
     Layout,
     PlateData,
@@ -43,8 +44,6 @@ from diffastro_bayes.plate import (
     split_global,
     unpack,
 )
-
-from diffastro_bayes.memory import LOGLIK_BYTES, auto_thin, loglik_bytes  # noqa: E402,F401  (sizes live with the memory guard)
 
 
 class ElementPrior(dist.Distribution):

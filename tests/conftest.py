@@ -31,6 +31,13 @@ TINY_SET = ["--set", "scan.n_transits=4", "--set", "scan.n_columns=4", "--set", 
 """The same as ``diffastro`` command-line overrides."""
 
 
+def must_not_run(what: str, why: str = "the refusal should come before any work"):
+    """A stand-in for ``what`` that fails the test if it is called."""
+    def f(*a, **k):
+        raise AssertionError(f"{what} was called: {why}")
+    return f
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _x64():
     assert jax.config.jax_enable_x64

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import xarray as xr
-from conftest import TINY, TINY_SET
+from conftest import TINY, TINY_SET, must_not_run
 
 from diffastro_bayes import cards, cli, errors, io
 from diffastro_bayes.physics.constants import UAS2RAD
@@ -51,12 +51,6 @@ def assert_clean_error(rc, err, command, *needles):
         assert n in lines[0], (n, lines[0])
 
 
-def _fail(what):
-    def f(*a, **k):
-        raise AssertionError(f"{what} was called: the refusal should come before any work")
-    return f
-
-
 @pytest.fixture
 def no_work(monkeypatch):
     """Simulating, solving and every command's main computation fail the test."""
@@ -72,7 +66,7 @@ def no_work(monkeypatch):
     for mod, name in ((simulate, "simulate"), (fit, "solve_map"), (nuts, "fit_nuts"), (forecast, "forecast"),
                       (sensitivity, "psense_blocks"), (sensitivity, "with_log_groups"), (sweep, "sweep_map"),
                       (sbc, "run_sbc"), (report, "make_report"), (report, "run_paper")):
-        monkeypatch.setattr(mod, name, _fail(f"{mod.__name__}.{name}"))
+        monkeypatch.setattr(mod, name, must_not_run(f"{mod.__name__}.{name}"))
 
 
 # --- files ------------------------------------------------------------------------------------

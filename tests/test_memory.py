@@ -10,7 +10,7 @@ import sys
 import textwrap
 
 import pytest
-from conftest import TINY, TINY_SET
+from conftest import TINY, TINY_SET, must_not_run
 
 from diffastro_bayes import errors, io, memory
 from diffastro_bayes import cli
@@ -22,20 +22,14 @@ def _run(capsys, *argv):
     return rc, out, [line for line in err.splitlines() if line.strip()]
 
 
-def _never(name):
-    def f(*a, **k):
-        raise AssertionError(f"{name} reached: the memory guard should have refused the job first")
-    return f
-
-
 @pytest.fixture
 def no_simulation(monkeypatch):
     """The simulator's allocations fail the test if reached."""
     import importlib
 
     forward = importlib.import_module("diffastro_bayes.simulate.forward")  # the module, not simulate.forward
-    monkeypatch.setattr(forward, "forward_jit", _never("forward_jit"))
-    monkeypatch.setattr(forward, "make_catalogue", _never("make_catalogue"))
+    monkeypatch.setattr(forward, "forward_jit", must_not_run("forward_jit", "the memory guard should have refused the job first"))
+    monkeypatch.setattr(forward, "make_catalogue", must_not_run("make_catalogue", "the memory guard should have refused the job first"))
 
 
 @pytest.fixture(scope="module")
@@ -72,8 +66,8 @@ def test_extrapolated_field_refused():
 def test_absurd_laplace_draws_refused(capsys, tmp_path, monkeypatch, tiny_file):
     from diffastro_bayes.infer import fit
 
-    monkeypatch.setattr(fit, "laplace_draws", _never("laplace_draws"))
-    monkeypatch.setattr(fit, "solve_map", _never("solve_map"))  # refused before the MAP runs
+    monkeypatch.setattr(fit, "laplace_draws", must_not_run("laplace_draws", "the memory guard should have refused the job first"))
+    monkeypatch.setattr(fit, "solve_map", must_not_run("solve_map", "the memory guard should have refused the job first"))  # refused before the MAP runs
     rc, out, err = _run(capsys, "solve", str(tiny_file), "--quiet", "--set", "solver.n_draws=100000000",
                         "--out", str(tmp_path / "fit.nc"))
     assert rc == 2 and len(err) == 1, err
@@ -84,7 +78,7 @@ def test_absurd_laplace_draws_refused(capsys, tmp_path, monkeypatch, tiny_file):
 def test_absurd_nuts_draws_refused(capsys, tmp_path, monkeypatch, tiny_file):
     from diffastro_bayes.infer import fit
 
-    monkeypatch.setattr(fit, "solve_map", _never("solve_map"))
+    monkeypatch.setattr(fit, "solve_map", must_not_run("solve_map", "the memory guard should have refused the job first"))
     rc, out, err = _run(capsys, "solve", str(tiny_file), "--quiet", "--method", "nuts", "--chains", "4",
                         "--draws", "1000000000", "--out", str(tmp_path / "fit.nc"))
     assert rc == 2 and len(err) == 1, err
@@ -94,7 +88,7 @@ def test_absurd_nuts_draws_refused(capsys, tmp_path, monkeypatch, tiny_file):
 def test_huge_sweep_refused(monkeypatch, tiny_sim, tiny_card):
     from diffastro_bayes.analysis import sweep
 
-    monkeypatch.setattr(sweep, "noise_realisation", _never("noise_realisation"))
+    monkeypatch.setattr(sweep, "noise_realisation", must_not_run("noise_realisation", "the memory guard should have refused the job first"))
     with pytest.raises(errors.ResourceError, match="a sweep of 3000000 members"):
         sweep.sweep_map(tiny_card, seeds=range(3_000_000), sim=tiny_sim, progress=False)
 

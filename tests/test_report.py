@@ -140,3 +140,20 @@ def test_paper_quick_end_to_end(tmp_path):
     assert set(findings.reproduced) <= {"yes", "no", "partly"} and len(findings) >= 5
     for name in FIGURES + ["fig_forecast.png", "paper.md", "index.html", "forecast_vs_fit.csv"]:
         assert (out / name).exists(), name
+
+
+def test_sbc_figure_is_drawn_by_arviz_plots_and_written_atomically(tmp_path):
+    """The SBC ECDF-PIT figure on synthetic ranks: arviz_plots draws it (no fallback, no
+    warning: warnings are errors here) and io.atomic writes the PNG, nothing else."""
+    import numpy as np
+    import xarray as xr
+
+    from diffastro_bayes.report.sbc import plot_sbc
+
+    rng = np.random.default_rng(0)
+    pit = xr.Dataset({"pit": (("chain", "draw", "parameter"), rng.random((1, 25, 3)))},
+                     coords={"chain": [0], "draw": np.arange(25), "parameter": ["a", "b", "c"]})
+    tree = xr.DataTree.from_dict({"prior_sbc": pit})
+    assert plot_sbc(tree, tmp_path / "sbc.png") == "arviz_plots.plot_ecdf_pit"
+    assert (tmp_path / "sbc.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sbc.png"]

@@ -24,7 +24,9 @@ def plot_sbc(tree: xr.DataTree, path) -> str:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             pc = azp.plot_ecdf_pit(tree, group="prior_sbc", var_names=["pit"], backend="matplotlib")
-        fig = pc if hasattr(pc, "savefig") else pc.viz["chart"].item()
+        # the matplotlib Figure itself (PlotCollection.savefig wants a path, not the in-memory
+        # buffer that io.atomic renders into)
+        fig = pc.viz["figure"].item()
     except Exception as err:  # noqa: BLE001 - any plotting failure falls back to matplotlib
         fig = None
         warnings.warn(f"arviz_plots ECDF-PIT plot failed ({err}); using matplotlib", RuntimeWarning, stacklevel=2)

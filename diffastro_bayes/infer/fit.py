@@ -395,8 +395,8 @@ def fit_tree(tree: xr.DataTree, res: MapResult, *, n_draws: int | None = None, s
     block) for every one of those draws (same chain and draw coordinates as the
     posterior, so ``arviz.psense_summary`` works on the file as it is; the draws are
     independent, so fewer ``n_draws`` is what thinning would be: the log likelihood takes
-    ``n_draws x 2 n_obs x 8`` bytes, 165 MB for the default card's ~20500 observations at
-    500 draws), point_estimate, laplace_sd, residuals, observed_data and constant_data
+    ``n_draws x 2 n_obs x 8`` bytes, 66 MB for the default card's ~20500 observations at
+    its default 200 draws), point_estimate, laplace_sd, residuals, observed_data and constant_data
     copied through, truth in the fit's gauge."""
     lay = res.layout
     coords = _coords(tree, lay)

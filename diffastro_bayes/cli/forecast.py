@@ -41,7 +41,7 @@ def add_cli(sub):
                                    "simulated geometry (no fit, no sampling, no truth), with the rule-of-thumb counts.")
     s.add_argument("card", nargs="?", default=None,
                    help="model card (default: the default card, or with --sim the card recorded in the file)")
-    s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a card entry (repeatable)")
+    options.add_set_option(s)
     s.add_argument("--seed", type=options.seed, default=0, help="seed of the simulated geometry (star field)")
     s.add_argument("--sim", default=None, help="use this observation file's geometry instead of simulating")
     s.add_argument("--csv", default=None, help="also write the per-block table to this CSV file")

@@ -66,3 +66,8 @@ def card_inputs(card_arg, card: dict | None = None) -> list[Path]:
     if card is not None and card.get("scenario", {}).get("catalogue"):
         paths.append(Path(card["scenario"]["catalogue"]))
     return paths
+
+
+def add_set_option(parser, help: str = "override a card entry (repeatable)") -> None:
+    """``--set KEY=VALUE`` (repeatable), parsed by ``cards.override`` / ``cards.load_card``."""
+    parser.add_argument("--set", action="append", metavar="KEY=VALUE", help=help)

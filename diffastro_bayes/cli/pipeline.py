@@ -51,15 +51,13 @@ def cmd_solve(args):
     io.check_outputs({"--out": args.out}, [args.input, *options.card_inputs(args.card)])
     sim = io.read_tree(args.input, kinds=("simulation",), command="solve")
     card = cards.load_card(args.card, args.set) if args.card else cards.override(fit.recorded_card(sim), args.set)
-    opts = {k: v for k, v in (("chains", args.chains), ("warmup", args.warmup), ("draws", args.draws),
-                              ("preconditioner", args.preconditioner), ("thin", args.thin)) if v is not None}
+    opts = {k: getattr(args, k) for k in NUTS_OPTIONS if getattr(args, k) is not None}
     t0 = time.perf_counter()
     tree = solve_tree(sim, card, args.method, progress=not args.quiet, nuts_options=opts, seed=args.seed)
     io.write_tree(tree, args.out)
     al, ac = diagnostics.normalized_residual_std(tree)
     print(f"{args.method} fit of {args.input} in {time.perf_counter() - t0:.1f} s -> {args.out}; "
           f"normalised residual std AL {al:.3f}, AC {ac:.3f}")
-    del fit
 
 
 NUTS_OPTIONS = ("chains", "warmup", "draws", "preconditioner", "thin")
@@ -73,8 +71,6 @@ def _check_nuts_options(args):
     if args.method != "nuts" and given:
         raise UsageError(f"{', '.join(given)} appl{'ies' if len(given) == 1 else 'y'} to --method nuts only, not to "
                          f"--method {args.method} (its Laplace draws are the card's solver.n_draws)")
-
-
 
 
 def cmd_run(args):
@@ -109,7 +105,7 @@ def cmd_run(args):
 def card_opts(sp, positional=True):
     if positional:
         sp.add_argument("card", nargs="?", default=None, help="model card (default: the default card)")
-    sp.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a card entry (repeatable)")
+    options.add_set_option(sp)
 
 
 def add_cli(sub):
@@ -126,7 +122,7 @@ def add_cli(sub):
                        "sample it with NUTS. The card defaults to the one recorded in the input file.")
     s.add_argument("input", help="observation file from 'diffastro simulate'")
     s.add_argument("--card", default=None, help="model card (default: the card recorded in the input)")
-    s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a card entry (repeatable)")
+    options.add_set_option(s)
     s.add_argument("--method", choices=["map", "nuts"], default="map", help="MAP + Laplace (default) or NUTS")
     s.add_argument("--chains", type=options.positive_int, default=None, help="NUTS chains (default: card nuts.chains)")
     s.add_argument("--warmup", type=options.nonnegative_int, default=None, help="NUTS warm-up steps (default: card)")

@@ -89,7 +89,7 @@ def add_cli(sub):
                    help=f"random seed, the same for every card (default {PAPER_SEED}: a field with 38 stars at G < 13, "
                         "like the paper's 37)")
     s.add_argument("--reuse", action="store_true", help="read existing fits/<card>.nc instead of refitting")
-    s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override an entry of every card")
+    options.add_set_option(s, "override an entry of every card")
     s.add_argument("--no-fits", action="store_true", help="do not keep the fit files (fits/<card>.nc)")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(func=cmd_paper)

@@ -35,7 +35,7 @@ def add_cli(sub):
                        "(chi-square per parameter, Bonferroni, p > 0.01). Without a card, a small scenario is used "
                        "(scan.n_transits = 4, scan.n_columns = 4, scenario.gmag_max = 14).")
     s.add_argument("card", nargs="?", default=None, help="model card (default: the small SBC scenario)")
-    s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a card entry (repeatable)")
+    options.add_set_option(s)
     s.add_argument("--n-sims", type=options.positive_int, default=100, help="simulated data sets (default 100)")
     s.add_argument("--method", choices=["nuts", "laplace"], default="nuts", help="posterior draws (default nuts)")
     s.add_argument("--warmup", type=options.nonnegative_int, default=100, help="NUTS warm-up per simulation (default 100)")

@@ -62,7 +62,7 @@ def add_cli(subparsers):
                "diffastro sweep --seeds 0:100 --prior priors.pm.scale=10,47,100 --dask --out sens.nc")
     s.add_argument("card", nargs="?", default=None, help="model card (default: the default card, or the card "
                    "recorded in --input)")
-    s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a card entry (repeatable)")
+    options.add_set_option(s)
     s.add_argument("--seeds", default=None, metavar="START:STOP[:STEP]|S1,S2,...",
                    help="noise seeds, e.g. 0:20 (default: the base observations only)")
     s.add_argument("--prior", action="append", metavar="priors.BLOCK.FIELD=V1,V2,...",

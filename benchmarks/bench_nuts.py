@@ -23,7 +23,7 @@ import time
 import arviz as az
 import numpy as np
 
-from diffastro_bayes import cards, simulate
+from diffastro_bayes import cards, io, simulate
 from diffastro_bayes.infer import fit, nuts
 from diffastro_bayes.physics import catalogue
 
@@ -44,8 +44,8 @@ def min_ess(lay, theta):
 
 
 def coords_of(lay):
-    return {"source": np.arange(lay.n_src), "frame": np.arange(lay.n_frame), "plate_coeff": fit.PLATE_COEFFS,
-            "quad_coeff": fit.QUAD_COEFFS, "fov": ["preceding", "following"], "ccd_row": np.arange(lay.n_rows),
+    return {"source": np.arange(lay.n_src), "frame": np.arange(lay.n_frame), "plate_coeff": io.PLATE_COEFFS,
+            "quad_coeff": io.QUAD_COEFFS, "fov": ["preceding", "following"], "ccd_row": np.arange(lay.n_rows),
             "ccd_col": np.arange(lay.n_cols), "degree": np.arange(3)}
 
 

@@ -14,7 +14,7 @@ import pytest
 import xarray as xr
 from numpyro.infer.util import potential_energy
 
-from diffastro_bayes import cards, solver
+from diffastro_bayes import cards, io, solver
 from diffastro_bayes.infer import fit, model
 from diffastro_bayes.physics import constants as C
 from diffastro_bayes.physics import instrument
@@ -69,7 +69,7 @@ def toy_tree(n_src=24, n_transits=2, n_cols=4, seed=0, noise=True) -> xr.DataTre
     dims = {"plate": ("frame", "plate_coeff"), "cal_al": ("fov", "ccd_row", "ccd_col", "degree"),
             "cal_ac": ("fov", "ccd_row", "ccd_col", "degree")}
     tr = xr.Dataset({k: lab(dims.get(k, "source"), v, "rad") for k, v in truth.items()},
-                    coords={k: v for k, v in cd.coords.items() if k != "obs"} | {"plate_coeff": fit.PLATE_COEFFS})
+                    coords={k: v for k, v in cd.coords.items() if k != "obs"} | {"plate_coeff": io.PLATE_COEFFS})
     tree = xr.DataTree.from_dict({"observed_data": od, "constant_data": cd, "truth": tr})
     tree.attrs["card"] = cards.dumps(toy_card())
     return tree
@@ -115,7 +115,7 @@ def test_potential_matches_solver_objective(toy, over):
     card = toy_card(**over)
     lay, data = res0.layout, res0.data
     prior = solver.prior_vectors(card, lay)
-    t_df = model.likelihood_df(card)
+    t_df = cards.likelihood_df(card)
     rng = np.random.default_rng(1)
     sd_s = np.sqrt(np.einsum("sii->si", np.asarray(res0.cov_s)))
     sd_g = np.sqrt(np.diag(np.asarray(res0.cov_g)))

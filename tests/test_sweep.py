@@ -94,7 +94,7 @@ def test_member_matches_solve_map(card, sim, local):
     the sweep runs 8 steps) and the gauge's star positions (the sweep's come from the base
     observations, solve_map's from the member's own): 0.01 uas covers both with room."""
     k = 7
-    tree = sweep.with_observations(sim, *sweep.noise_realisation(sim, card, SEEDS[k]))
+    tree = io.with_observations(sim, *sweep.noise_realisation(sim, card, SEEDS[k]))
     res = fit.solve_map(tree, card)
     pe = local["point_estimate"].isel(sweep=k)
     for name in ("eta0", "zeta0", "cal_al", "cal_ac"):

@@ -134,7 +134,6 @@ def noise_realisation(sim: xr.DataTree, card: dict, seed: int) -> tuple[np.ndarr
     return clean_eta + n_eta, clean_zeta + n_zeta
 
 
-with_observations = io.with_observations  # (kept for callers of this module's name)
 
 
 # --- the batched solver ----------------------------------------------------------------------

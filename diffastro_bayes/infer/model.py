@@ -102,9 +102,6 @@ class ElementPrior(dist.Distribution):
         return self.loc + self.scale * e
 
 
-likelihood_df = cards.likelihood_df
-"""Student-t degrees of freedom of the likelihood, or None for the Gaussian one
-(:func:`cards.likelihood_df`, re-exported: the one expression, a card question)."""
 
 
 def _obs_dist(pred, sigma, t_df):

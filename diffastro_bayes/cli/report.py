@@ -36,7 +36,6 @@ def cmd_report(args):
     out = io.check_output_dir(args.out, args.fits, REPORT_FILES)
     _no_input_named(out, args.fits, "fig6_residuals_*.png")
     trees = [io.read_tree(f, kinds=io.FIT_KINDS, command="report") for f in args.fits]
-    io.make_output_dir(out)
     use_agg()
     written = make_report(trees, out, labels=args.label)
     print(f"report of {len(args.fits)} fit(s) -> {args.out}: " + ", ".join(sorted(written)))
@@ -53,7 +52,6 @@ def cmd_paper(args):
     card_files = [p for n in names for p in options.card_inputs(n)]
     out = io.check_output_dir(args.out, card_files, PAPER_FILES + tuple(f"fits/{n}.nc" for n in names))
     _no_input_named(out, card_files, "fig6_residuals_*.png")
-    io.make_output_dir(out)
     use_agg()
     t0 = time.perf_counter()
     records = run_paper(args.out, quick=args.quick, seed=args.seed, cards_list=args.cards, overrides=args.set,

@@ -216,7 +216,7 @@ mas/yr): the default card is the shipped ``default.toml``, see :func:`default_ca
 PRIOR_FAMILIES = ("flat", "normal", "student_t", "laplace")
 OBSERVATION_MODELS = ("gaia", "all_2d", "af_1d_no_sm")
 """``observations.model`` (DEFAULTS explains them)."""
-MAX_TRANSITS = 1461  # a year of EPSL at four transits a day
+MAX_TRANSITS = 1461  # ~6 months at the EPSL's 8 transits a day (the EPSL itself ran 28 days, ~224 transits)
 
 
 def _merge(base: dict, new: dict, path: str = "") -> None:
@@ -299,7 +299,7 @@ def validate(card: dict) -> dict:
     except (ValueError, TypeError):
         raise CardError(f"scan.start = {scan['start']!r} is not a date (ISO 8601, e.g. '2014-07-25T10:31:26')") from None
     need(scan["n_transits"] >= 1, "scan.n_transits must be at least 1")
-    need(scan["n_transits"] <= MAX_TRANSITS, f"scan.n_transits must be at most {MAX_TRANSITS} (a year of EPSL)")
+    need(scan["n_transits"] <= MAX_TRANSITS, f"scan.n_transits must be at most {MAX_TRANSITS} (about six months at the EPSL's 8 transits a day)")
     need(1 <= scan["n_columns"] <= 9, "scan.n_columns must be in 1..9 (AF1..AF9)")
     need(scan["first_fov"] in ("preceding", "following"), "scan.first_fov must be 'preceding' or 'following'")
     for key in ("spin_rate_as_s", "column_interval_s", "window_s"):

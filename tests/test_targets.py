@@ -99,6 +99,25 @@ def test_catalogue_ids_and_unobservable_targets():
         _card({"targets": {"mode": "both"}})
 
 
+def test_synthetic_target_parallaxes_follow_the_fields_magnitude_law():
+    """Targets draw parallaxes like the field's stars of their G (lognormal about
+    ``parallax_median_mas(G)``), not one flat median for every magnitude."""
+    from diffastro_bayes.physics.catalogue import PARALLAX_SIGMA_LN, Catalogue, parallax_median_mas
+    from diffastro_bayes.simulate.targets import add_targets
+
+    empty = Catalogue(**{k: np.zeros(0, np.int64 if k == "source_id" else float)
+                         for k in ("source_id", "ra", "dec", "pmra", "pmdec", "parallax", "gmag")})
+    window = {"center_ra": 4.71, "center_dec": 1.16, "position_angle": 1.79}
+    n = 4000
+    for g in (10.0, 16.0):
+        card = _card({"effects": {"parallax": True}, "targets": {"n": n, "gmag": g, "pattern": "disc"}})
+        cat, is_t = add_targets(card, empty, window, np.random.default_rng(5))
+        ln = np.log(cat.parallax[is_t] / C.MAS2RAD)
+        # the median of ln(plx) has standard error ~1.25 sigma_ln / sqrt(n) = 0.014: 5 of them
+        assert abs(np.median(ln) - np.log(parallax_median_mas(g))) < 5 * 1.25 * PARALLAX_SIGMA_LN / np.sqrt(n)
+        assert abs(np.std(ln) / PARALLAX_SIGMA_LN - 1.0) < 0.05
+
+
 # --- item 2: the reconstruction against a dense oracle ---------------------------------------------
 
 

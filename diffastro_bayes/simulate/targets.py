@@ -11,7 +11,8 @@ marks them.  Two sources, which may be combined:
   the middle of the reference stars to beyond the field's edge (the window is 0.4 deg
   along scan; a +-15 s time window observes to ~0.25 deg), or ``pattern = "disc"``
   uniform in the disc of that radius; proper motions drawn from the field's lognormal
-  law (and parallaxes, when the card has them), from their own random stream;
+  law (and parallaxes, when the card has them, from the field's magnitude-dependent
+  lognormal, `physics.catalogue.parallax_median_mas`), from their own random stream;
 * ``targets.source_ids``: stars of the catalogue (or of the synthetic field) marked as
   targets.
 """
@@ -23,10 +24,10 @@ import numpy as np
 from diffastro_bayes.errors import SimulationError
 from diffastro_bayes.physics import constants as C
 from diffastro_bayes.physics.catalogue import (
-    PARALLAX_MEDIAN_MAS,
     PARALLAX_SIGMA_LN,
     Catalogue,
     _inverse_gnomonic,
+    parallax_median_mas,
 )
 
 
@@ -61,7 +62,7 @@ def add_targets(card: dict, cat: Catalogue, window: dict, rng: np.random.Generat
     ra, dec = _inverse_gnomonic(u_al * s + u_ac * c, u_al * c - u_ac * s, window["center_ra"], window["center_dec"])
     mu = np.minimum(sc["pm_median_masyr"] * np.exp(sc["pm_sigma_ln"] * rng.standard_normal(n)), sc["pm_max_masyr"])
     theta = 2.0 * np.pi * rng.random(n)
-    plx = (PARALLAX_MEDIAN_MAS * np.exp(PARALLAX_SIGMA_LN * rng.standard_normal(n)) * C.MAS2RAD
+    plx = (parallax_median_mas(tg["gmag"]) * np.exp(PARALLAX_SIGMA_LN * rng.standard_normal(n)) * C.MAS2RAD
            if card["effects"]["parallax"] else np.zeros(n))
     first = int(cat.source_id.max()) + 1 if len(cat) else 1
     new = Catalogue(source_id=np.arange(first, first + n, dtype=np.int64), ra=ra, dec=dec,

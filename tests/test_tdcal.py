@@ -2,6 +2,7 @@
 prior between segments (``model.calibration_segment_days``, ``priors.cal_walk``), and the
 simulator's drifting truth (``truth.calibration_drift_mas_per_day``, ``_jump_*``)."""
 
+import _small_fits
 import numpy as np
 import pytest
 import reference
@@ -242,29 +243,12 @@ def test_epsl7_tdcal_z_scores_over_20_seeds():
     gmax = float(os.environ.get("TDCAL_GMAG_MAX", "15"))
     n_seeds = int(os.environ.get("TDCAL_SEEDS", "20"))
     card = cards.load_card("epsl7_tdcal", [f"scenario.gmag_max={gmax}"])
-    z_all, norm, names = [], [], []
-    for seed in range(n_seeds):
-        sim = simulate.simulate(card, seed=seed)
-        res = fit.solve_map(sim, card)
-        truth = fit.truth_in_gauge(res, sim["truth"].to_dataset())
-        est, sd = res.params, res.sd()
-        for k in est:
-            s = np.asarray(sd[k])
-            free = s > 0
-            z_all.append((np.asarray(est[k]) - np.asarray(truth[k]))[free] / s[free])
-            names.append(k)
-        re, rz = residuals(res.params, res.data)
-        norm.append((np.std(re / res.data.sigma_eta), np.std(rz / res.data.sigma_zeta)))
-        print(f"seed {seed}: z mean {np.concatenate(z_all).mean():+.4f} sd {np.concatenate(z_all).std():.4f}; "
-              f"residual sd {norm[-1][0]:.3f} {norm[-1][1]:.3f}", flush=True)
-    z = np.concatenate(z_all)
-    norm = np.array(norm)
-    per_block = {k: np.concatenate([zz for n, zz in zip(names, z_all) if n == k]) for k in set(names)}
+    rec = _small_fits.recover(card, range(n_seeds), verbose=True)
+    z, norm = rec.z, rec.norm
     print(f"\nepsl7_tdcal (G < {gmax}), {n_seeds} seeds: {z.size} z-scores: mean {z.mean():+.4f}, sd {z.std():.4f}; "
           f"normalised residual sd AL {norm[:, 0].min():.3f}..{norm[:, 0].max():.3f}, "
           f"AC {norm[:, 1].min():.3f}..{norm[:, 1].max():.3f}")
-    for k, v in sorted(per_block.items()):
-        print(f"  {k}: n {v.size}, mean {v.mean():+.3f}, sd {v.std():.3f}")
+    print("\n".join(rec.block_lines()))
     assert np.all((0.93 < norm) & (norm < 1.05))
     assert abs(z.mean()) < 0.05
     assert 0.95 < z.std() < 1.05

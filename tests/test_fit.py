@@ -1,5 +1,6 @@
 """The MAP fit file and the paper's findings that the default suite can afford."""
 
+import _small_fits
 import numpy as np
 import pytest
 
@@ -10,7 +11,9 @@ from diffastro_bayes.infer import fit
 
 @pytest.fixture(scope="module")
 def small_fit(small_sim, small_map):
-    return fit.fit_tree(small_sim, small_map, n_draws=50)
+    """The session's shared fit tree of the small simulation (also read by test_forecast,
+    test_report and test_sensitivity): these checks do not depend on the number of draws."""
+    return _small_fits.fit_tree(small_sim, small_map)
 
 
 def test_fit_groups_names_and_dims(small_fit, small_sim):

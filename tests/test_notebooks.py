@@ -2,23 +2,31 @@
 pairing of its reviewed .py (percent format) with outputs stripped.
 
 Size: ``DIFFASTRO_NB_SMALL=1`` (G < 14, 4 transits, one short NUTS chain).  The
-quickstart writes its simulation into ``DIFFASTRO_NB_CACHE`` and the other two read it,
-so the three share one simulation; JAX's persistent compilation cache (a directory of
-this test session) lets the kernels reuse each other's compiled programs.
+quickstart writes its simulation into ``DIFFASTRO_NB_CACHE`` and the posterior and prior
+notebooks read it, so the three share one simulation; JAX's persistent compilation cache (a
+directory of this test session) lets the kernels reuse each other's compiled programs.
+
+The four executions are independent kernels, each in a child process (:data:`RUNNER`), so
+they run side by side on a second core while the test process waits: target_stars starts
+with the quickstart, the two that read the quickstart's simulation when it has finished.
 """
 
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import jupytext  # the test extra installs these: a missing one is an error, not a skip
-import nbclient
+import nbclient  # noqa: F401  (the children use it)
 import nbformat
 import pytest
 
 NB_DIR = Path(__file__).resolve().parent.parent / "notebooks"
-ORDER = ["quickstart", "posterior_uncertainty", "prior_sensitivity", "target_stars"]  # the quickstart writes the shared simulation
+ORDER = ["quickstart", "posterior_uncertainty", "prior_sensitivity", "target_stars"]
+AFTER = {"posterior_uncertainty": "quickstart", "prior_sensitivity": "quickstart"}
+"""Notebooks that read what another one writes (the quickstart's simulation) start when it has finished."""
 TIMEOUT_S = 600
 EXPECTED_TEXT = {
     # what each notebook must print: its key results, not just "no error"
@@ -48,29 +56,80 @@ def test_notebook_is_paired_and_stripped(name):
             assert cell.get("execution_count") is None, f"{name}.ipynb holds execution counts"
 
 
+RUNNER = """
+import sys
+import nbclient, nbformat
+src, dst, cwd, timeout = sys.argv[1:]
+nb = nbformat.read(src, as_version=4)
+try:
+    nbclient.NotebookClient(nb, timeout=int(timeout), kernel_name="python3",
+                            resources={"metadata": {"path": cwd}}).execute()
+finally:
+    nbformat.write(nb, dst)  # the outputs so far, also after a failing cell
+"""
+"""Executes one notebook in a child process; a failing cell's traceback (CellExecutionError)
+goes to its stderr."""
+
+
+class _Runs:
+    """The notebook executions of this module, started as soon as what they read exists."""
+
+    def __init__(self, env, tmp, wanted):
+        self.env, self.tmp, self.wanted, self.procs = env, tmp, wanted, {}
+
+    def _start_ready(self):
+        for name in self.wanted:
+            dep = AFTER.get(name) if AFTER.get(name) in self.wanted else None
+            if name not in self.procs and (dep is None or (dep in self.procs and self.procs[dep].poll() is not None)):
+                cwd = self.tmp / name
+                cwd.mkdir()
+                self.procs[name] = subprocess.Popen(
+                    [sys.executable, "-c", RUNNER, str(NB_DIR / f"{name}.ipynb"), str(self.tmp / f"{name}.ipynb"),
+                     str(cwd), str(TIMEOUT_S)], env=self.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                    text=True)
+
+    def result(self, name):
+        """The executed notebook ``name`` (waits for it; fails the test if a cell failed)."""
+        self._start_ready()
+        while self.procs.get(name) is None:  # waits for what it reads
+            self.procs[AFTER[name]].wait()
+            self._start_ready()
+        proc = self.procs[name]
+        try:
+            _, err = proc.communicate(timeout=TIMEOUT_S + 120)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, err = proc.communicate()
+            pytest.fail(f"{name} did not finish in {TIMEOUT_S + 120} s: {err[-3000:]}")
+        self._start_ready()
+        assert proc.returncode == 0, f"{name} failed:\n{err[-5000:]}"
+        return nbformat.read(self.tmp / f"{name}.ipynb", as_version=4)
+
+    def close(self):
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.kill()
+            proc.communicate()
+
+
 @pytest.fixture(scope="module")
-def nb_env(tmp_path_factory):
+def runs(tmp_path_factory, request):
     cache = tmp_path_factory.mktemp("nb_cache")
-    env = {"DIFFASTRO_NB_SMALL": "1", "DIFFASTRO_NB_CACHE": str(cache),
+    env = {**os.environ, "DIFFASTRO_NB_SMALL": "1", "DIFFASTRO_NB_CACHE": str(cache),
            "MPLBACKEND": "module://matplotlib_inline.backend_inline",  # figures become image outputs
            "JAX_COMPILATION_CACHE_DIR": str(tmp_path_factory.mktemp("jax_cache")),
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5"}
-    old = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    yield env
-    for k, v in old.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
+    # only the notebooks this session runs (``-k``), in ORDER
+    selected = {item.callspec.params["name"] for item in request.session.items
+                if getattr(item, "originalname", None) == "test_notebook_executes"}
+    r = _Runs(env, tmp_path_factory.mktemp("nb_runs"), [n for n in ORDER if n in selected])
+    yield r
+    r.close()
 
 
 @pytest.mark.parametrize("name", ORDER)
-def test_notebook_executes(name, nb_env, tmp_path):
-    nb = nbformat.read(NB_DIR / f"{name}.ipynb", as_version=4)
-    client = nbclient.NotebookClient(nb, timeout=TIMEOUT_S, kernel_name="python3",
-                                     resources={"metadata": {"path": str(tmp_path)}})
-    client.execute()  # raises CellExecutionError with the failing cell's traceback
+def test_notebook_executes(name, runs):
+    nb = runs.result(name)
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
     text = "".join(o.get("text", "") if o.output_type == "stream" else o.get("data", {}).get("text/plain", "")
                    for o in outputs if o.output_type in ("stream", "execute_result", "display_data"))

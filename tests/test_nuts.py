@@ -419,22 +419,31 @@ def test_nuts_fit_records_ebfmi_on_all_draws(toy_nuts):
     assert ss["step_size"].dims == ("chain", "draw")
 
 
-def test_jitter_varies_the_trajectory_or_the_step(toy):
+def test_jitter_varies_the_trajectory_or_the_step(toy, toy_nuts):
     """Whitened HMC (the default kernel): each draw integrates for trajectory_length x
     U(1 - j, 1 + j), so its leapfrog count lies in ceil((1 -+ j) T / eps) and varies (j = 0:
-    the one count ceil(T / eps)).  NUTS (nuts.whitened_kernel = "nuts"): after warm-up every
-    draw's step size lies within 1 -+ j of the adapted one and varies; j = 0: one step size."""
+    the one count ceil(T / eps)); j > 0 is the module's shared run (the card's default
+    j = 0.2, both chains).  NUTS (nuts.whitened_kernel = "nuts"): after warm-up every draw's
+    step size lies within 1 -+ j of the adapted one and varies; j = 0: one step size."""
     tree, _, _ = toy
     T = toy_card()["nuts"]["trajectory_length"]
-    for j in (0.0, 0.5):
-        out = nuts.fit_nuts(tree, toy_card(nuts={"jitter": j}), chains=1, warmup=WARMUP, draws=100, progress=False,
-                            seed=2)
+    j_default = toy_card()["nuts"]["jitter"]
+    a = toy_nuts["posterior"].attrs
+    assert j_default > 0 and a["jitter"] == j_default and a["kernel"] == "HMC"
+    for j in (0.0, j_default):
+        if j == 0:
+            out = nuts.fit_nuts(tree, toy_card(nuts={"jitter": j}), chains=1, warmup=WARMUP, draws=100,
+                                progress=False, seed=2)
+        else:
+            out = toy_nuts
         ss = out["sample_stats"]
-        eps, n = ss["step_size"].values[0], ss["n_steps"].values[0]
-        assert np.ptp(eps) == 0  # HMC: the adapted step size, fixed after warm-up
-        lo, hi = np.ceil((1 - j) * T / eps[0] - 1e-9), np.ceil((1 + j) * T / eps[0] + 1e-9)
-        assert np.all((n >= lo) & (n <= hi)), (n.min(), n.max(), lo, hi)
-        assert (np.ptp(n) == 0) if j == 0 else (np.ptp(n) >= 0.5 * (hi - lo))
+        for c in range(ss.sizes["chain"]):
+            eps, n = ss["step_size"].values[c], ss["n_steps"].values[c]
+            assert np.ptp(eps) == 0  # HMC: the adapted step size, fixed after warm-up
+            lo, hi = np.ceil((1 - j) * T / eps[0] - 1e-9), np.ceil((1 + j) * T / eps[0] + 1e-9)
+            assert np.all((n >= lo) & (n <= hi)), (n.min(), n.max(), lo, hi)
+            assert (np.ptp(n) == 0) if j == 0 else (hi > lo and np.ptp(n) >= 0.5 * (hi - lo))
+    for j in (0.0, 0.5):
         out = nuts.fit_nuts(tree, toy_card(nuts={"jitter": j, "whitened_kernel": "nuts"}), chains=1, warmup=WARMUP,
                             draws=100, progress=False, seed=2)
         assert out["posterior"].attrs["kernel"] == "NUTS"

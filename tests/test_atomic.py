@@ -1,7 +1,6 @@
 """The one writer (``io.atomic``) under hostile conditions, in subprocesses.
 
-Each test runs a child Python (bounded by a timeout; those that need no signal from the test
-run side by side, :func:`batch`) that writes through ``io.atomic``,
+Each test runs a child Python (bounded by a timeout) that writes through ``io.atomic``,
 mostly as ``diffastro simulate`` on the tiny card, with ``os.write`` on the hidden
 temporary file (``.NAME.*.tmp``) patched to be slow, to fail with ENOSPC, to raise, or
 to swallow a KeyboardInterrupt.  Afterwards: the right exit status, one stderr line,
@@ -145,40 +144,12 @@ def test_signal_during_write_leaves_nothing(tmp_path, signum, status, text):
     assert text in err
 
 
-@pytest.fixture(scope="module")
-def batch(tmp_path_factory):
-    """The ``diffastro simulate`` children that need no signal from the test, started side by
-    side (the signal tests before them have filled the session's compilation cache for the
-    tiny card), each in its own folder over a pre-existing target: {mode: (proc, folder,
-    target)}; "disk" writes onto a 64 kB tmpfs (or is the reason it could not be mounted)."""
-    runs = {}
-    for mode in ("enospc", "boom", "swallow", "convert"):
-        folder = tmp_path_factory.mktemp(mode)
-        target = _target(folder)
-        runs[mode] = (_simulate(target, mode), folder, target)
-    disk = tmp_path_factory.mktemp("full") / "disk"
-    disk.mkdir()
-    why = _mount_tmpfs(disk, size="64k")
-    if why:
-        runs["disk"] = why
-    else:
-        target = _target(disk)
-        runs["disk"] = (_simulate(target, "none"), disk, target)
-    yield runs
-    for run in runs.values():
-        if not isinstance(run, str) and run[0].poll() is None:
-            run[0].kill()
-            run[0].communicate()
-    if not why:
-        subprocess.run(["umount", str(disk)], check=False, timeout=30)
-
-
-def test_enospc_inside_the_write(batch):
-    proc, folder, target = batch["enospc"]
-    rc, _, err = _finish(proc)
+def test_enospc_inside_the_write(tmp_path):
+    target = _target(tmp_path)
+    rc, out, err = _finish(_simulate(target, "enospc"))
     assert rc == 2, (rc, err)
     assert rc != 139
-    _assert_clean(folder, target, err)
+    _assert_clean(tmp_path, target, err)
     assert "No space left on device" in err and err.startswith("diffastro simulate: error:"), err
 
 
@@ -190,36 +161,42 @@ def _mount_tmpfs(folder: Path, size="1m"):
     return None if r.returncode == 0 else f"mount -t tmpfs refused here: {r.stderr.strip() or r.returncode}"
 
 
-def test_full_disk_tmpfs(batch):
-    if isinstance(batch["disk"], str):
-        pytest.skip(batch["disk"])
-    proc, disk, target = batch["disk"]
-    # the tiny card's simulation (~260 kB; the card of the other children, whose compiled
-    # programs are in the session's cache) does not fit in 64 kB
-    rc, _, err = _finish(proc)
-    assert rc == 2, (rc, err)
-    _assert_clean(disk, target, err)
-    assert "No space left on device" in err, err
+def test_full_disk_tmpfs(tmp_path):
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    why = _mount_tmpfs(disk, size="64k")
+    if why:
+        pytest.skip(why)
+    try:
+        target = _target(disk)
+        # the tiny card's simulation (~260 kB; the card of the other children, whose compiled
+        # programs are in the session's cache) does not fit in 64 kB
+        rc, _, err = _finish(_simulate(target, "none"))
+        assert rc == 2, (rc, err)
+        _assert_clean(disk, target, err)
+        assert "No space left on device" in err, err
+    finally:
+        subprocess.run(["umount", str(disk)], timeout=30)
 
 
-def test_exception_in_the_writer(batch):
+def test_exception_in_the_writer(tmp_path):
     """A bug inside the writer: its traceback (exit 1), but no success and nothing left."""
-    proc, folder, target = batch["boom"]
-    rc, out, err = _finish(proc)
+    target = _target(tmp_path)
+    rc, out, err = _finish(_simulate(target, "boom"))
     assert rc == 1, (rc, err)
-    assert "boom in the writer" in err and "simulated" not in out + err  # the success message goes to stderr (logging)
-    assert _tmp_files(folder) == [] and target.read_bytes() == OLD
+    assert "boom in the writer" in err and "simulated" not in out + err + err  # the success message goes to stderr (logging)
+    assert _tmp_files(tmp_path) == [] and target.read_bytes() == OLD
 
 
 @pytest.mark.parametrize("mode", ["swallow", "convert"])
-def test_swallowed_interrupt_is_not_success(batch, mode):
+def test_swallowed_interrupt_is_not_success(tmp_path, mode):
     """The writer catches the KeyboardInterrupt after the handler ran (and returns, or
     raises something else): the received flag still ends the command as interrupted."""
-    proc, folder, target = batch[mode]
-    rc, out, err = _finish(proc)
+    target = _target(tmp_path)
+    rc, out, err = _finish(_simulate(target, mode))
     assert rc == 130, (rc, err)
     assert "simulated" not in out + err  # the success message goes to stderr (logging)
-    _assert_clean(folder, target, err)
+    _assert_clean(tmp_path, target, err)
 
 
 # --- io.atomic directly (no JAX: fast) -------------------------------------------------------

@@ -7,8 +7,8 @@ notebooks read it, so the three share one simulation; JAX's persistent compilati
 directory of this test session) lets the kernels reuse each other's compiled programs.
 
 The four executions are independent kernels, each in a child process (:data:`RUNNER`), so
-they run side by side on a second core while the test process waits: target_stars starts
-with the quickstart, the two that read the quickstart's simulation when it has finished.
+two run side by side (:data:`PARALLEL`) while the test process waits: target_stars starts
+with the quickstart, the two that read the quickstart's simulation after it.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import jupytext  # the test extra installs these: a missing one is an error, not a skip
@@ -28,6 +29,9 @@ ORDER = ["quickstart", "posterior_uncertainty", "prior_sensitivity", "target_sta
 AFTER = {"posterior_uncertainty": "quickstart", "prior_sensitivity": "quickstart"}
 """Notebooks that read what another one writes (the quickstart's simulation) start when it has finished."""
 TIMEOUT_S = 600
+PARALLEL = int(os.environ.get("DIFFASTRO_TEST_NB_PARALLEL", "2"))
+"""Kernels at a time (``DIFFASTRO_TEST_NB_PARALLEL``; 1: one after another): two for a
+2-core machine; more only oversubscribe it (each JAX process runs its own thread pools)."""
 EXPECTED_TEXT = {
     # what each notebook must print: its key results, not just "no error"
     "quickstart": ["Gauss-Newton iterations", "std(residual / sigma): AL", "stability_uas",
@@ -72,44 +76,43 @@ goes to its stderr."""
 
 
 class _Runs:
-    """The notebook executions of this module, started as soon as what they read exists."""
+    """The notebook executions of this module: at most :data:`PARALLEL` at a time, each
+    started as soon as what it reads exists."""
 
     def __init__(self, env, tmp, wanted):
         self.env, self.tmp, self.wanted, self.procs = env, tmp, wanted, {}
 
     def _start_ready(self):
         for name in self.wanted:
+            if sum(p.poll() is None for p in self.procs.values()) >= PARALLEL:
+                return
             dep = AFTER.get(name) if AFTER.get(name) in self.wanted else None
             if name not in self.procs and (dep is None or (dep in self.procs and self.procs[dep].poll() is not None)):
                 cwd = self.tmp / name
                 cwd.mkdir()
-                self.procs[name] = subprocess.Popen(
-                    [sys.executable, "-c", RUNNER, str(NB_DIR / f"{name}.ipynb"), str(self.tmp / f"{name}.ipynb"),
-                     str(cwd), str(TIMEOUT_S)], env=self.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                    text=True)
+                with open(self.tmp / f"{name}.err", "w") as err:
+                    self.procs[name] = subprocess.Popen(
+                        [sys.executable, "-c", RUNNER, str(NB_DIR / f"{name}.ipynb"), str(self.tmp / f"{name}.ipynb"),
+                         str(cwd), str(TIMEOUT_S)], env=self.env, stdout=subprocess.DEVNULL, stderr=err)
 
     def result(self, name):
         """The executed notebook ``name`` (waits for it; fails the test if a cell failed)."""
-        self._start_ready()
-        while self.procs.get(name) is None:  # waits for what it reads
-            self.procs[AFTER[name]].wait()
+        t0 = time.monotonic()
+        while name not in self.procs or self.procs[name].poll() is None:
             self._start_ready()
-        proc = self.procs[name]
-        try:
-            _, err = proc.communicate(timeout=TIMEOUT_S + 120)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            _, err = proc.communicate()
-            pytest.fail(f"{name} did not finish in {TIMEOUT_S + 120} s: {err[-3000:]}")
+            if time.monotonic() - t0 > 2 * TIMEOUT_S:
+                pytest.fail(f"{name} did not finish in {2 * TIMEOUT_S} s")
+            time.sleep(0.2)
         self._start_ready()
-        assert proc.returncode == 0, f"{name} failed:\n{err[-5000:]}"
+        err = (self.tmp / f"{name}.err").read_text()
+        assert self.procs[name].returncode == 0, f"{name} failed:\n{err[-5000:]}"
         return nbformat.read(self.tmp / f"{name}.ipynb", as_version=4)
 
     def close(self):
         for proc in self.procs.values():
             if proc.poll() is None:
                 proc.kill()
-            proc.communicate()
+            proc.wait()
 
 
 @pytest.fixture(scope="module")

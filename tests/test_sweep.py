@@ -21,7 +21,9 @@ from diffastro_bayes.plate import residuals
 
 BASE_SEED = 0
 BATCH = 5
-SEEDS = list(range(20))
+SEEDS = list(range(10))
+"""Two batches: the Dask sweep gives one to each of its 2 workers, so gathering them in
+seed order is tested (20 seeds, 4 batches, cost twice as much for the same checks)."""
 
 
 @pytest.fixture(scope="module")

@@ -27,7 +27,7 @@ from typing import Any
 
 from diffastro_bayes.errors import CardError
 from diffastro_bayes.physics import instrument
-from diffastro_bayes.physics.catalogue import G_PIVOT
+from diffastro_bayes.physics.catalogue import G_PIVOT, pm_component_rms
 
 _PRIOR = lambda family, scale, df=4.0: {"family": family, "scale": scale, "df": df}  # noqa: E731
 
@@ -135,9 +135,13 @@ DEFAULTS: dict[str, Any] = {
     "priors": {
         "positions": _PRIOR("flat", 3600.0),  # eta0, zeta0 [arcsec]
         # proper motions [mas/yr]: the rms per component of the synthetic field's motions
-        # (lognormal |pm|, median 20 mas/yr, log-sigma 1.1: sqrt(20^2 exp(2 1.1^2) / 2) = 47),
-        # so that the prior's second moment matches the population it describes
-        "pm": _PRIOR("normal", 47.0),
+        # (lognormal |pm|, median 20 mas/yr, log-sigma 1.1: sqrt(20^2 exp(2 1.1^2) / 2) = 47,
+        # the paper cards' prior; 45.3 with the draw's cap at 1000 mas/yr), so that the prior's
+        # second moment matches the population it describes.  population = true: the scale is
+        # the scenario's own population rms per component, cap included
+        # (physics.catalogue.pm_component_rms; 45.3 for the default scenario), and the scale
+        # key is ignored (cards.prior_scale; needs the synthetic field, scenario.catalogue = "")
+        "pm": {**_PRIOR("normal", 47.0), "population": False},
         "parallax": _PRIOR("normal", 10.0),  # [mas]
         "plate_linear": _PRIOR("normal", 0.1),  # a, b, d, e about the identity [1]
         "plate_offset": _PRIOR("normal", 60.0),  # c, f [arcsec]
@@ -337,6 +341,9 @@ def validate(card: dict) -> dict:
          "model.plate_coordinates must be 'gnomonic' or 'field_angles'")
     need(m["calibration_segment_days"] >= 0, "model.calibration_segment_days must be >= 0 (0: one segment)")
     need(card["priors"]["cal_walk"]["family"] == "normal", "priors.cal_walk.family must be 'normal' (a Gaussian random walk)")
+    need(not (card["priors"]["pm"]["population"] and sc["catalogue"]),
+         "priors.pm.population = true needs the synthetic field (scenario.catalogue = \"\"): "
+         "a catalogue's motions have no scenario population; set priors.pm.scale instead")
     for name, prior in card["priors"].items():
         need(prior["family"] in PRIOR_FAMILIES, f"priors.{name}.family must be one of {PRIOR_FAMILIES}")
         need(prior["scale"] > 0, f"priors.{name}.scale must be positive")
@@ -577,6 +584,17 @@ def _read_card_file(path: Path) -> dict:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise CardError(f"{path}: not valid TOML ({err})") from None
+
+
+def prior_scale(card: dict, name: str) -> float:
+    """The scale of prior ``priors.<name>`` in its card unit: ``priors.pm`` with
+    ``population = true`` takes the scenario's population rms per component
+    (:func:`physics.catalogue.pm_component_rms`), every other prior its ``scale``."""
+    q = card["priors"][name]
+    if q.get("population", False):
+        sc = card["scenario"]
+        return pm_component_rms(sc["pm_median_masyr"], sc["pm_sigma_ln"], sc["pm_max_masyr"])
+    return q["scale"]
 
 
 def ac_cal_by_prior(card: dict) -> bool:

@@ -201,37 +201,46 @@ def _distinct_per(group, src, mask, n_groups: int) -> np.ndarray:
 
 def initial_guess(lay: Layout, data: PlateData):
     """Data-only starting point: reference positions from the reference frame (or each
-    star's mean), per-frame affine plates fitted to them, zero pm and calibration."""
+    star's mean), per-frame affine plates fitted to them, zero pm and calibration.
+
+    Only measured values enter: a 1-D window's AC and a Sky Mapper row's AL (stand-ins,
+    ``data.observed`` false) are replaced by the star's mean measured value before
+    projecting, and each direction's means and plate fits use that direction's measured
+    rows only (an SM row's AL stand-in, 0, in the AL plate fit put the start's AL plates
+    of the SM frames far from any solution, where the forecast and the gauge analysis
+    linearise: docs/gauge.md, "The gauge with 1-D faint windows")."""
     src, frame = np.asarray(data.source), np.asarray(data.frame)
     observed = np.asarray(data.observed, bool)
-    # a 1-D window's AC stand-in (0) is replaced by the star's mean measured AC before projecting
     S = lay.n_src
-    z_obs = np.where(observed[:, 1], np.asarray(data.zeta), 0.0)
-    z_mean = np.bincount(src, z_obs, minlength=S) / np.maximum(np.bincount(src, observed[:, 1], minlength=S), 1)
-    zeta = np.where(observed[:, 1], np.asarray(data.zeta), z_mean[src])
+
+    def filled(v, j):  # measured values, the star's mean measured value elsewhere
+        v = np.asarray(v)
+        mean = np.bincount(src, np.where(observed[:, j], v, 0.0), minlength=S) \
+            / np.maximum(np.bincount(src, observed[:, j], minlength=S), 1)
+        return np.where(observed[:, j], v, mean[src])
+
+    eta, zeta = filled(data.eta, 0), filled(data.zeta, 1)
     if lay.plate_coordinates == "field_angles":
-        x, y = np.asarray(data.eta - data.eta_ref), zeta
+        x, y = eta - np.asarray(data.eta_ref), zeta
     else:
-        x, y = (np.asarray(a) for a in to_tangent(data.eta, zeta, data.eta_ref))
-    cnt = np.maximum(np.bincount(src, minlength=S), 1)
-    X = np.bincount(src, x, minlength=S) / cnt
-    Y = np.bincount(src, y, minlength=S) / cnt
-    in0 = (frame == 0) & observed[:, 0]
-    X[src[in0]] = x[in0]
-    in0 = (frame == 0) & observed[:, 1]
-    Y[src[in0]] = y[in0]
+        x, y = (np.asarray(a) for a in to_tangent(eta, zeta, data.eta_ref))
     theta_s = np.zeros((S, lay.ns))
-    theta_s[:, 0], theta_s[:, 1] = X, Y
-    plates = np.zeros((lay.n_frame, lay.n_plate_coef))
+    for j, v in enumerate((x, y)):
+        m = observed[:, j]
+        mean = np.bincount(src[m], v[m], minlength=S) / np.maximum(np.bincount(src[m], minlength=S), 1)
+        in0 = (frame == 0) & m
+        mean[src[in0]] = v[in0]
+        theta_s[:, j] = mean
+    X, Y = theta_s[:, 0], theta_s[:, 1]
+    plates = np.tile(np.array([1.0, 0, 0, 0, 1, 0]), (lay.n_frame, 1))
+    if lay.n_plate_coef > 6:
+        plates = np.pad(plates, ((0, 0), (0, lay.n_plate_coef - 6)))
     for k in range(lay.n_frame):
-        m = frame == k
-        M = np.stack([x[m], y[m], np.ones(m.sum())], 1)
-        if m.sum() >= 3:
-            ca = np.linalg.lstsq(M, X[src[m]], rcond=None)[0]
-            cz = np.linalg.lstsq(M, Y[src[m]], rcond=None)[0]
-            plates[k, :6] = np.concatenate([ca, cz])
-        else:
-            plates[k, :6] = [1, 0, 0, 0, 1, 0]
+        for j, target in ((0, X), (1, Y)):
+            m = (frame == k) & observed[:, j]
+            if m.sum() >= 3:
+                M = np.stack([x[m], y[m], np.ones(m.sum())], 1)
+                plates[k, 3 * j:3 * j + 3] = np.linalg.lstsq(M, target[src[m]], rcond=None)[0]
     theta_g = np.concatenate([plates[1:].reshape(-1), np.zeros(lay.n_cal)])
     return jnp.asarray(theta_s), jnp.asarray(theta_g)
 

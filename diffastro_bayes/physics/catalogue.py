@@ -301,6 +301,22 @@ def _inv_cum_shape(y):
     return G_PIVOT + np.where(lg <= 0.0, lg / SLOPE_BRIGHT, lg / SLOPE_FAINT)
 
 
+def pm_component_rms(pm_median_masyr: float, pm_sigma_ln: float, pm_max_masyr: float) -> float:
+    """rms of one proper-motion component [mas/yr] of :func:`synthetic_field`'s draw.
+
+    ``|mu| = m exp(s N(0, 1))`` redrawn above the cap ``c`` is a lognormal truncated at
+    ``c``; with ``L = ln(c / m)``, ``E[|mu|^2] = m^2 exp(2 s^2) Phi(L/s - 2 s) / Phi(L/s)``,
+    and a uniform direction gives each component half of it:
+    ``rms = m exp(s^2) sqrt(Phi(L/s - 2 s) / (2 Phi(L/s)))`` (45.3 mas/yr for median 20,
+    log-sigma 1.1, cap 1000; 47.4 without the cap)."""
+    m, s, c = float(pm_median_masyr), float(pm_sigma_ln), float(pm_max_masyr)
+    if s == 0.0:
+        return m / math.sqrt(2.0)
+    phi = lambda x: 0.5 * math.erfc(-x / math.sqrt(2.0))  # noqa: E731
+    L = math.log(c / m)
+    return m * math.exp(s * s) * math.sqrt(phi(L / s - 2.0 * s) / (2.0 * phi(L / s)))
+
+
 def _check_finite_positive(name, value):
     if not (math.isfinite(value) and value > 0.0):
         raise ValueError(f"{name} must be finite and > 0, got {value!r}")

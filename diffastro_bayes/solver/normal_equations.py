@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
 
-from diffastro_bayes.cards import ac_cal_by_prior
+from diffastro_bayes.cards import ac_cal_by_prior, prior_scale
 from diffastro_bayes.physics import constants as C
 from diffastro_bayes.plate import Layout, PlateData, predict_local, star_position
 from diffastro_bayes.solver.order import (
@@ -92,7 +92,7 @@ def prior_vectors(card: dict, lay: Layout) -> PriorVec:
     def spec(block, n, loc=0.0):
         q = pr[block]
         return (np.full(n, FAMILY_CODE[q["family"]]), np.broadcast_to(np.asarray(loc, float), (n,)).copy(),
-                np.full(n, q["scale"] * unit[block]), np.full(n, q["df"]))
+                np.full(n, prior_scale(card, block) * unit[block]), np.full(n, q["df"]))
 
     star_blocks = ["positions", "positions"] + ["pm", "pm"] * lay.pm + ["parallax"] * lay.parallax
     s = [spec(b, lay.n_src) for b in star_blocks]
@@ -107,12 +107,14 @@ def prior_vectors(card: dict, lay: Layout) -> PriorVec:
     if lay.calibration:
         c = spec("cal", lay.n_cal)
         # per Legendre degree (the coefficients' fastest axis): model.cal_prior_degree_factors,
-        # where the AF AC calibration is regularised by this prior (cards.ac_cal_by_prior:
-        # observations.model other than all_2d, a proper priors.cal); all_2d keeps one scale for every degree, so it reproduces the earlier model's
-        # numbers (with the gauge-constrained AC calibration a tighter prior pulls the weakly
-        # seen directions: 20-seed z sd 1.49 with the factors, 1.015 without)
+        # on the AC half only and only where the AF AC calibration is regularised by this prior
+        # (cards.ac_cal_by_prior: observations.model other than all_2d, a proper priors.cal).
+        # The AL calibration (and all_2d's AC) is gauge-constrained, its truth projected with flat
+        # priors, and keeps one scale for every degree: a tighter prior there pulls the weakly seen
+        # directions away from that truth (all_2d 20-seed z sd 1.49 with the factors, 1.015 without)
         if ac_cal_by_prior(card):
-            c[2][:] *= np.tile(np.asarray(card["model"]["cal_prior_degree_factors"], float), lay.n_cal // 3)
+            f = np.tile(np.asarray(card["model"]["cal_prior_degree_factors"], float), lay.n_cal // 3)
+            c[2][:] *= np.where(np.arange(lay.n_cal) >= lay.n_cal_one, f, 1.0)
         if lay.n_seg > 1:  # segments 1.. hang on the random walk from segment 0 (walk_terms), no own prior
             later = (np.arange(lay.n_cal) % lay.n_cal_one) >= lay.n_ccd * 3
             c = (np.where(later, FLAT, c[0]), *c[1:])

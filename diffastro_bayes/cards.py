@@ -139,8 +139,9 @@ DEFAULTS: dict[str, Any] = {
         # the paper cards' prior; 45.3 with the draw's cap at 1000 mas/yr), so that the prior's
         # second moment matches the population it describes.  population = true: the scale is
         # the scenario's own population rms per component, cap included
-        # (physics.catalogue.pm_component_rms; 45.3 for the default scenario), and the scale
-        # key is ignored (cards.prior_scale; needs the synthetic field, scenario.catalogue = "")
+        # (physics.catalogue.pm_component_rms; 45.3 for the default scenario) and the scale key
+        # is ignored (cards.prior_scale; needs the synthetic field, scenario.catalogue = ""); an
+        # override of priors.pm.scale (--set, a prior sweep) without population sets it false
         "pm": {**_PRIOR("normal", 47.0), "population": False},
         "parallax": _PRIOR("normal", 10.0),  # [mas]
         "plate_linear": _PRIOR("normal", 0.1),  # a, b, d, e about the identity [1]
@@ -498,7 +499,11 @@ def override(card: dict, overrides: list[str] | dict | None) -> dict:
     (``["scan.n_transits=4"]``) or a dict, nested or with dotted keys.  An unknown key,
     a wrong type or an out-of-range value is a one-line :class:`CardError` naming the key."""
     out = copy.deepcopy(card)
-    _merge(out, _nested(overrides))
+    nested = _nested(overrides)
+    _merge(out, nested)
+    pm = nested.get("priors", {}).get("pm", {}) if isinstance(nested.get("priors"), dict) else {}
+    if isinstance(pm, dict) and "scale" in pm and "population" not in pm:
+        out["priors"]["pm"]["population"] = False  # an explicit scale (a --set, a sweep) is that scale
     return validate(out)
 
 

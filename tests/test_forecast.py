@@ -94,7 +94,7 @@ def test_counts_only_uses_the_gauge_analysis_count(tiny_sim, tiny_card, tiny_map
 
 
 def test_counts_only_on_the_default_card(default_sim, default_card):
-    """docs/gauge.md: 38 gauge constraints on the default card (seed 1; 96 with every AF window
+    """docs/gauge.md: 51 gauge constraints on the default card (seed 1; 96 with every AF window
     2-D, observations.model = "all_2d"), as the analysis finds."""
     from diffastro_bayes import solver
     from diffastro_bayes.infer import fit
@@ -107,4 +107,4 @@ def test_counts_only_on_the_default_card(default_sim, default_card):
     nm = fit.gauge_matrix(lay, solver.normal_at(lay, theta_s, theta_g, data, idx, prior, fisher=True, with_prior=False),
                           theta_s, prior, ac_cal=fit.ac_cal_by_prior(default_card))
     cons, analysis = gauge.analyse(lay, default_card, nm, np.asarray(theta_s[:, 0]), np.asarray(theta_s[:, 1]))
-    assert c["n_constraints"] == len(cons.names) == analysis.n_null == 38
+    assert c["n_constraints"] == len(cons.names) == analysis.n_null == 51

@@ -27,25 +27,20 @@ from diffastro_bayes.infer import fit
 from diffastro_bayes.plate import residuals
 
 
-_GAIA_XFAIL = pytest.mark.xfail(strict=True, reason=(
-    "observations.model = 'gaia' (issue 12), measured 2026-12-15: z mean -0.0016 but sd 0.930 over 45008 values "
-    "(pm_zeta sd 0.678, zeta0 0.887; eta0 0.964, pm_eta 0.989, plate 0.949, cal_al 1.012, cal_ac 0.987); residual "
-    "sd / expectation within bounds. A faint star's AC proper motion from 8 SM measurements (1.6..5 mas) over 24 h "
-    "has a data sd ~1000 mas/yr, so the 1000 mas/yr pm prior, far wider than the simulated population "
-    "(47 mas/yr rms), dominates it and the posterior is too wide for the truth: the premise of this criterion "
-    "(every parameter fixed by the data) no longer holds in AC. Open."))
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("obs_model", [
     # the observation model every earlier figure was measured on: CI keeps it reproducible
     pytest.param("all_2d", marks=pytest.mark.calibration),
-    # the new default (issue 12): on demand, a strict xfail until the AC pm prior question is settled
-    pytest.param("gaia", marks=_GAIA_XFAIL),
+    # the default (issue 12): 1-D faint AF windows + SM AC, the population pm prior
+    pytest.param("gaia"),
 ])
 def test_default_card_z_scores_over_20_seeds(obs_model):
-    card = cards.load_card("default", {"observations": {"model": obs_model}})
-    assert card["priors"]["pm"]["scale"] >= 1000.0  # the premise of the criterion (module doc)
+    if obs_model == "all_2d":  # the earlier model with its weakly informative pm prior (module doc)
+        card = cards.load_card("default", {"observations": {"model": "all_2d"}, "priors": {"pm": {"population": False}}})
+        assert card["priors"]["pm"]["scale"] >= 1000.0
+    else:  # the default card as shipped
+        card = cards.load_card("default")
+        assert card["observations"]["model"] == "gaia" and card["priors"]["pm"]["population"]
     z_all, norm, blocks = [], [], {}
     expected = None
     for seed in range(20):
@@ -56,7 +51,7 @@ def test_default_card_z_scores_over_20_seeds(obs_model):
         for k in est:
             s = np.asarray(sd[k])
             free = s > 0
-            z_all.append(((np.asarray(est[k]) - np.asarray(truth[k]))[free] / s[free]))
+            z_all.append((np.asarray(est[k]) - np.asarray(truth[k]))[free] / s[free])
             blocks.setdefault(k, []).append(z_all[-1])
         re, rz = residuals(res.params, res.data)  # NaN where a direction was not measured
         norm.append((np.nanstd(re / res.data.sigma_eta), np.nanstd(rz / res.data.sigma_zeta)))

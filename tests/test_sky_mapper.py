@@ -191,11 +191,19 @@ def test_fit_file_and_forecast(gaia_sim, gaia_map, gaia_card):
     row = tab[(tab.direction == "AC") & (tab.gmag_bin == "13-14")].iloc[0]
     assert row.n_obs == int(np.sum(ac & (g >= 13) & (g < 14))) > 0
     fc = forecast.forecast(gaia_sim, gaia_card)
-    # the AC blocks agree (measured: cal_ac 0.3 %, pm_zeta 0.06 % at most); the AL blocks do not
-    # on this tiny card (the fit's eta0 sd ~12x the forecast's: a direction nearly null at the
-    # data-only start but not at the MAP, an open problem, see the issue's closing note)
-    for name, rtol in (("pm_zeta", 2e-3), ("cal_ac", 5e-3)):
-        np.testing.assert_allclose(fc.sd[name], np.asarray(gaia_map.sd()[name]), rtol=rtol)
+    # every parameter's forecast sd equals the fit's Laplace sd to 1e-3 relative (measured
+    # 2026-12-15: 6e-5 at most, plate constants; the start and the MAP differ by ~1e-6 of the
+    # Jacobian). Before the start took only measured values (an SM row's AL stand-in entered the
+    # AL plate fits) the fit's eta0 sd was ~12x the forecast's.
+    sd = gaia_map.sd()
+    for name in sd:
+        np.testing.assert_allclose(fc.sd[name], np.asarray(sd[name]), rtol=1e-3, atol=0, err_msg=name)
+    # and the residuals: std(r / sigma) over the measurements that exist equals the leverages'
+    # sqrt(mean(1 - h)) within 3 sampling sd, 3 / sqrt(2 n) (AC: 8 SM rows for a faint star's 2 AC
+    # parameters; the forecast at the old start predicted ~0.05 too much on perfect_g15)
+    h, ok = fc.leverage, np.column_stack([al, ac])
+    for got, j in zip(diagnostics.normalized_residual_std(tree), (0, 1)):
+        assert abs(got - np.sqrt(np.mean(1 - h[ok[:, j], j]))) < 3 / np.sqrt(2 * ok[:, j].sum())
     # stars with AC per AF CCD: the 2-D AF windows there, and on AF1 the SM stars (shared calibration)
     lay = gaia_map.layout
     ccd = lay.ccd_index(cd["fov_idx"].values, cd["ccd_row_idx"].values, cd["ccd_col_idx"].values)

@@ -249,7 +249,8 @@ def test_target_z_scores_over_20_seeds_in_both_modes():
     the window centre (beyond the reference stars along scan).  z = (estimate - truth in
     the fit's gauge) / Laplace sd for every target and parameter: mean within +-0.05, sd
     within 0.95..1.05, in both modes.  ``pytest -m slow tests/test_targets.py -s``."""
-    card = cards.load_card("default", {"targets.n": 40, "targets.pattern": "disc", "targets.gmag": 14.0})
+    card = cards.load_card("default", {"targets.n": 40, "targets.pattern": "disc", "targets.gmag": 14.0,
+                                       "priors.pm.population": False})
     z = {"held_out": [], "joint": []}
     share = []
     for seed in range(20):

@@ -490,25 +490,34 @@ def truth_in_gauge(res: MapResult, truth: xr.Dataset, n_iter: int = 6) -> dict:
 
     The point on the gauge-constraint surface that predicts exactly what the truth
     predicts: a constrained Gauss-Newton fit of the plate model to the truth's own
-    noise-free predictions, started at the truth (flat priors).  Along exactly null
-    directions this changes no prediction; along the nearly null ones it is the
-    closest equivalent point as measured by the data's weights."""
+    noise-free predictions, started at the truth.  Along exactly null directions this
+    changes no prediction; along the nearly null ones it is the closest equivalent point
+    in the metric of the fit's curvature:
+
+    * ``all_2d`` (and a flat ``priors.cal``): flat priors, the data's weights alone (the
+      earlier model's convention; parallax keeps its prior, not a gauge mode);
+    * otherwise (:func:`ac_cal_by_prior`, the default ``"gaia"``): every prior of the fit,
+      centred at the truth, so the metric is the posterior precision ``H = J^T W J + P``.
+      Then ``estimate - truth_in_gauge = K (J^T W e - P theta_true)`` with ``K`` the
+      constrained inverse of ``H``, whose covariance over the noise ``e`` and a truth drawn
+      from the prior is ``K H K = K``, the fit's constrained Laplace covariance: the z-scores
+      are calibrated on every direction the priors regularise, weakly seen or not
+      (docs/gauge.md, "The gauge with 1-D faint windows")."""
     lay = res.layout
     ts, tg = truth_vectors(truth, lay, res.data)
     if len(res.constraints.names) == 0:
         return _unpack(lay, ts, tg)
     pe, pz = _predict(_unpack(lay, ts, tg), res.data, coords=lay.plate_coordinates)
     data_t = res.data._replace(eta=pe, zeta=pz)
-    # flat priors, except for parallax, which is regularised by its prior (not a gauge mode)
-    keep = np.zeros(lay.ns, bool)
-    keep[lay.ns - 1] = lay.parallax
     kind_s, kind_g = np.asarray(res.prior.kind_s), np.asarray(res.prior.kind_g)
-    flat = res.prior._replace(kind_s=np.where(keep[None], kind_s, 0).astype(kind_s.dtype),
-                              kind_g=np.zeros_like(kind_g), walk_prec=0.0 * np.asarray(res.prior.walk_prec))
-    if ac_cal_by_prior(res.card):  # the AC calibration is not a gauge mode: the truth stays where it is
-        ac = np.asarray(_ac_cal_cells(lay))
-        flat = flat._replace(kind_g=np.where(ac, kind_g, 0).astype(kind_g.dtype),
-                             loc_g=np.where(ac, tg, np.asarray(res.prior.loc_g)))
+    keep = np.zeros(lay.ns, bool)  # parallax is regularised by its prior (not a gauge mode), at the prior's mean
+    keep[lay.ns - 1] = lay.parallax
+    if ac_cal_by_prior(res.card):  # the posterior-precision metric: every prior, centred at the truth
+        loc_s = np.where(keep[None], np.asarray(res.prior.loc_s), np.asarray(ts))
+        flat = res.prior._replace(loc_s=loc_s, loc_g=np.asarray(tg), walk_prec=0.0 * np.asarray(res.prior.walk_prec))
+    else:  # flat priors, except for parallax
+        flat = res.prior._replace(kind_s=np.where(keep[None], kind_s, 0).astype(kind_s.dtype),
+                                  kind_g=np.zeros_like(kind_g), walk_prec=0.0 * np.asarray(res.prior.walk_prec))
     for _ in range(n_iter):
         ts, tg, step = solver.gn_step(lay, ts, tg, data_t, res.index, flat, res.constraints.arrays(),
                                       order=getattr(res, "order", elimination.STARS))

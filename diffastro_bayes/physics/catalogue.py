@@ -312,7 +312,7 @@ def pm_component_rms(pm_median_masyr: float, pm_sigma_ln: float, pm_max_masyr: f
     m, s, c = float(pm_median_masyr), float(pm_sigma_ln), float(pm_max_masyr)
     if s == 0.0:
         return m / math.sqrt(2.0)
-    phi = lambda x: 0.5 * math.erfc(-x / math.sqrt(2.0))  # noqa: E731
+    phi = lambda x: 0.5 * math.erfc(-x / math.sqrt(2.0))
     L = math.log(c / m)
     return m * math.exp(s * s) * math.sqrt(phi(L / s - 2.0 * s) / (2.0 * phi(L / s)))
 

@@ -35,7 +35,10 @@ PAPER_OVERRIDES = {"solver": {"n_draws": 200}}
 """Full-size study: the cards as shipped, with 200 Laplace draws per fit file (the Laplace
 sd does not depend on the number of draws; the files stay small)."""
 
-TARGET_TESTS = {"card": "default", "overrides": {"targets": {"gmag": 13.0}, "priors": {"cal": {"family": "flat"}}},
+# the target tests keep the 1000 mas/yr pm prior they were measured with (the default card's
+# is the population since issue 12: priors.pm.population)
+_TARGET_PRIORS = {"cal": {"family": "flat"}, "pm": {"population": False}}
+TARGET_TESTS = {"card": "default", "overrides": {"targets": {"gmag": 13.0}, "priors": _TARGET_PRIORS},
                 "scales": (0.5, 1.0, 2.0, 4.0), "seeds_noise": range(1), "seeds_distance": range(41),
                 "n_targets": 50, "n_bins": 5}
 """The paper's two target tests (:func:`report.targets.run_target_tests`): the default card
@@ -48,7 +51,7 @@ gauge; the default card's normal 2 mas prior then pulls the MAP along it, away f
 
 QUICK_TARGET_TESTS = {"card": "default", "overrides": {"scan": {"n_transits": 4, "n_columns": 4},
                                                        "scenario": {"gmag_max": 14.0}, "targets": {"gmag": 13.0},
-                                                       "priors": {"cal": {"family": "flat"}}},
+                                                       "priors": _TARGET_PRIORS},
                       "scales": (0.5, 1.0, 2.0), "seeds_noise": range(1), "seeds_distance": range(2), "n_targets": 20,
                       "n_bins": 2}
 """``--quick``: the target tests on the tiny field (4 transits x 4 columns, G < 14), 20 targets."""

@@ -107,14 +107,14 @@ def prior_vectors(card: dict, lay: Layout) -> PriorVec:
     if lay.calibration:
         c = spec("cal", lay.n_cal)
         # per Legendre degree (the coefficients' fastest axis): model.cal_prior_degree_factors,
-        # on the AC half only and only where the AF AC calibration is regularised by this prior
-        # (cards.ac_cal_by_prior: observations.model other than all_2d, a proper priors.cal).
-        # The AL calibration (and all_2d's AC) is gauge-constrained, its truth projected with flat
-        # priors, and keeps one scale for every degree: a tighter prior there pulls the weakly seen
-        # directions away from that truth (all_2d 20-seed z sd 1.49 with the factors, 1.015 without)
+        # where the AF AC calibration is regularised by this prior (cards.ac_cal_by_prior:
+        # observations.model other than all_2d, a proper priors.cal; fit.truth_in_gauge then pins
+        # the truth with these priors). all_2d keeps one scale for every degree, so it reproduces
+        # the earlier model's numbers (its truth is projected with flat priors, and a tighter prior
+        # there pulls the weakly seen directions away from that truth: 20-seed z sd 1.49 with the
+        # factors, 1.015 without)
         if ac_cal_by_prior(card):
-            f = np.tile(np.asarray(card["model"]["cal_prior_degree_factors"], float), lay.n_cal // 3)
-            c[2][:] *= np.where(np.arange(lay.n_cal) >= lay.n_cal_one, f, 1.0)
+            c[2][:] *= np.tile(np.asarray(card["model"]["cal_prior_degree_factors"], float), lay.n_cal // 3)
         if lay.n_seg > 1:  # segments 1.. hang on the random walk from segment 0 (walk_terms), no own prior
             later = (np.arange(lay.n_cal) % lay.n_cal_one) >= lay.n_ccd * 3
             c = (np.where(later, FLAT, c[0]), *c[1:])

@@ -140,8 +140,8 @@ DEFAULTS: dict[str, Any] = {
         # second moment matches the population it describes.  population = true: the scale is
         # the scenario's own population rms per component, cap included
         # (physics.catalogue.pm_component_rms; 45.3 for the default scenario) and the scale key
-        # is ignored (cards.prior_scale; needs the synthetic field, scenario.catalogue = ""); an
-        # override of priors.pm.scale (--set, a prior sweep) without population sets it false
+        # is ignored (cards.prior_scale); with a catalogue (scenario.catalogue) the scale applies;
+        # an override of priors.pm.scale (--set, a prior sweep) without population sets it false
         "pm": {**_PRIOR("normal", 47.0), "population": False},
         "parallax": _PRIOR("normal", 10.0),  # [mas]
         "plate_linear": _PRIOR("normal", 0.1),  # a, b, d, e about the identity [1]
@@ -342,9 +342,6 @@ def validate(card: dict) -> dict:
          "model.plate_coordinates must be 'gnomonic' or 'field_angles'")
     need(m["calibration_segment_days"] >= 0, "model.calibration_segment_days must be >= 0 (0: one segment)")
     need(card["priors"]["cal_walk"]["family"] == "normal", "priors.cal_walk.family must be 'normal' (a Gaussian random walk)")
-    need(not (card["priors"]["pm"]["population"] and sc["catalogue"]),
-         "priors.pm.population = true needs the synthetic field (scenario.catalogue = \"\"): "
-         "a catalogue's motions have no scenario population; set priors.pm.scale instead")
     for name, prior in card["priors"].items():
         need(prior["family"] in PRIOR_FAMILIES, f"priors.{name}.family must be one of {PRIOR_FAMILIES}")
         need(prior["scale"] > 0, f"priors.{name}.scale must be positive")
@@ -593,10 +590,11 @@ def _read_card_file(path: Path) -> dict:
 
 def prior_scale(card: dict, name: str) -> float:
     """The scale of prior ``priors.<name>`` in its card unit: ``priors.pm`` with
-    ``population = true`` takes the scenario's population rms per component
-    (:func:`physics.catalogue.pm_component_rms`), every other prior its ``scale``."""
+    ``population = true`` takes the synthetic field's population rms per component
+    (:func:`physics.catalogue.pm_component_rms`; with a catalogue, ``scenario.catalogue``,
+    there is no scenario population and ``scale`` applies), every other prior its ``scale``."""
     q = card["priors"][name]
-    if q.get("population", False):
+    if q.get("population", False) and not card["scenario"]["catalogue"]:
         sc = card["scenario"]
         return pm_component_rms(sc["pm_median_masyr"], sc["pm_sigma_ln"], sc["pm_max_masyr"])
     return q["scale"]

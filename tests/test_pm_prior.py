@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from diffastro_bayes import cards, errors, solver
+from diffastro_bayes import cards, solver
 from diffastro_bayes.physics import catalogue
 from diffastro_bayes.physics import constants as C
 from diffastro_bayes.plate import layout_from
@@ -56,7 +56,8 @@ def test_prior_vectors_read_the_population_scale(tiny_sim):
     np.testing.assert_allclose(pm, cards.prior_scale(card, "pm"), rtol=1e-12)
 
 
-def test_population_prior_needs_the_synthetic_field(tmp_path):
-    with pytest.raises(errors.CardError, match="priors.pm.population = true needs the synthetic field"):
-        cards.card_from_dict({"scenario": {"catalogue": str(tmp_path / "stars.csv")},
-                              "priors": {"pm": {"population": True}}})
+def test_population_prior_is_the_synthetic_fields_only(tmp_path):
+    """A catalogue's motions have no scenario population: its card's scale applies."""
+    card = cards.card_from_dict({"scenario": {"catalogue": str(tmp_path / "stars.csv")},
+                                 "priors": {"pm": {"population": True, "scale": 1000.0}}})
+    assert cards.prior_scale(card, "pm") == 1000.0

@@ -1,21 +1,22 @@
-"""Truth recovery on the default card over 20 seeds (the frame-solution issue's
-acceptance test; slow, ~10 min: ``pytest -m slow tests/test_recovery.py -s``).
+"""Truth recovery on the default card over 20 seeds (the frame-solution issue's and issue
+12's acceptance test; slow: ``pytest -m "slow or calibration" tests/test_recovery.py -s``).
 
 z = (posterior mean - truth in the fit's gauge) / posterior sd over all free latent
 parameters: mean within +-0.05, sd within 0.95..1.05; normalised residual sd, over the
 measurements that exist, within 0.93..1.05 of its degrees-of-freedom expectation
-sqrt(mean(1 - leverage)) in AL and AC.  Measured 2026-12-13 on the observation model of
-then (every AF window 2-D, now ``observations.model = "all_2d"``): z mean +0.040, sd 1.015
-(45008 values); residual sd AL 0.961..0.985, AC 0.964..0.983.  On the "gaia" default (1-D
-faint AF windows + Sky Mapper AC) the raw AC residual sd is ~0.88..0.92: a faint star has 8
-SM AC measurements for its 2 AC parameters; the expectation from the leverages says so.
+sqrt(mean(1 - leverage)) in AL and AC.
 
-The default card's proper-motion prior is weakly informative (1000 mas/yr), so every
-parameter is fixed by the data.  With the population prior of the paper's cards
-(normal, 47 mas/yr: ``--set priors.pm.scale=47``) the same run gives z mean +0.056, sd
-1.088: that prior is informative for faint stars over 24 h and the synthetic field's
-motions are lognormal, not normal, so z-scores against one field's fixed truth are not
-calibrated (docs/gauge.md, "Priors, the gauge and z-scores").
+* ``gaia``, the default card as shipped (1-D faint AF windows + Sky Mapper AC, the
+  population pm prior ``priors.pm.population``, the truth in the posterior-precision metric,
+  docs/gauge.md), measured 2026-12-15 (1404 s on the 2-core VM under load 13-15; ``slow``):
+  z mean +0.0054, sd 1.0092 (45008 values; per block mean/sd: cal_ac -0.002/0.984, cal_al
+  -0.017/1.031, eta0 +0.014/1.058, plate +0.131/0.987, pm_eta +0.005/1.032, pm_zeta
+  +0.000/0.979, zeta0 -0.117/0.978); residual sd / expectation AL 0.985..1.010, AC
+  0.967..1.010. The raw AC residual sd is ~0.88..0.92: a faint star has 8 SM AC
+  measurements for its 2 AC parameters, and the expectation from the leverages says so.
+* ``all_2d`` with the weakly informative 1000 mas/yr pm prior (every AF window 2-D, the
+  observation model before issue 12; the CI calibration check), measured 2026-12-13:
+  z mean +0.040, sd 1.015 (45008 values); residual sd AL 0.961..0.985, AC 0.964..0.983.
 """
 
 import numpy as np

@@ -369,7 +369,8 @@ def prior_sweep(tree: xr.DataTree, card: dict | None = None, grid: dict | None =
     shifts, stabs = [], []
     for key, values in grid.items():
         for v in values:
-            ref = cards.get_key(card, key)
+            # the effective pm scale (priors.pm.population: the scenario's rms, cards.prior_scale)
+            ref = cards.prior_scale(card, "pm") if key == "priors.pm.scale" else cards.get_key(card, key)
             numeric = all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in (v, ref))
             value = v * ref if (relative and numeric) else v
             c = cards.override(card, {key: value})

@@ -64,6 +64,7 @@ __all__ = [
     "Catalogue",
     "CatalogueError",
     "synthetic_field",
+    "pm_component_rms",
     "expected_count",
     "in_window",
     "window_coordinates",

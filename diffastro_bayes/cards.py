@@ -27,7 +27,7 @@ from typing import Any
 
 from diffastro_bayes.errors import CardError
 from diffastro_bayes.physics import instrument
-from diffastro_bayes.physics.catalogue import G_PIVOT
+from diffastro_bayes.physics.catalogue import G_PIVOT, pm_component_rms
 
 _PRIOR = lambda family, scale, df=4.0: {"family": family, "scale": scale, "df": df}  # noqa: E731
 
@@ -135,9 +135,14 @@ DEFAULTS: dict[str, Any] = {
     "priors": {
         "positions": _PRIOR("flat", 3600.0),  # eta0, zeta0 [arcsec]
         # proper motions [mas/yr]: the rms per component of the synthetic field's motions
-        # (lognormal |pm|, median 20 mas/yr, log-sigma 1.1: sqrt(20^2 exp(2 1.1^2) / 2) = 47),
-        # so that the prior's second moment matches the population it describes
-        "pm": _PRIOR("normal", 47.0),
+        # (lognormal |pm|, median 20 mas/yr, log-sigma 1.1: sqrt(20^2 exp(2 1.1^2) / 2) = 47,
+        # the paper cards' prior; 45.3 with the draw's cap at 1000 mas/yr), so that the prior's
+        # second moment matches the population it describes.  population = true: the scale is
+        # the scenario's own population rms per component, cap included
+        # (physics.catalogue.pm_component_rms; 45.3 for the default scenario) and the scale key
+        # is ignored (cards.prior_scale); with a catalogue (scenario.catalogue) the scale applies;
+        # an override of priors.pm.scale (--set, a prior sweep) without population sets it false
+        "pm": {**_PRIOR("normal", 47.0), "population": False},
         "parallax": _PRIOR("normal", 10.0),  # [mas]
         "plate_linear": _PRIOR("normal", 0.1),  # a, b, d, e about the identity [1]
         "plate_offset": _PRIOR("normal", 60.0),  # c, f [arcsec]
@@ -491,7 +496,11 @@ def override(card: dict, overrides: list[str] | dict | None) -> dict:
     (``["scan.n_transits=4"]``) or a dict, nested or with dotted keys.  An unknown key,
     a wrong type or an out-of-range value is a one-line :class:`CardError` naming the key."""
     out = copy.deepcopy(card)
-    _merge(out, _nested(overrides))
+    nested = _nested(overrides)
+    _merge(out, nested)
+    pm = nested.get("priors", {}).get("pm", {}) if isinstance(nested.get("priors"), dict) else {}
+    if isinstance(pm, dict) and "scale" in pm and "population" not in pm:
+        out["priors"]["pm"]["population"] = False  # an explicit scale (a --set, a sweep) is that scale
     return validate(out)
 
 
@@ -577,6 +586,18 @@ def _read_card_file(path: Path) -> dict:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise CardError(f"{path}: not valid TOML ({err})") from None
+
+
+def prior_scale(card: dict, name: str) -> float:
+    """The scale of prior ``priors.<name>`` in its card unit: ``priors.pm`` with
+    ``population = true`` takes the synthetic field's population rms per component
+    (:func:`physics.catalogue.pm_component_rms`; with a catalogue, ``scenario.catalogue``,
+    there is no scenario population and ``scale`` applies), every other prior its ``scale``."""
+    q = card["priors"][name]
+    if q.get("population", False) and not card["scenario"]["catalogue"]:
+        sc = card["scenario"]
+        return pm_component_rms(sc["pm_median_masyr"], sc["pm_sigma_ln"], sc["pm_max_masyr"])
+    return q["scale"]
 
 
 def ac_cal_by_prior(card: dict) -> bool:

@@ -1,21 +1,22 @@
-"""Truth recovery on the default card over 20 seeds (the frame-solution issue's
-acceptance test; slow, ~10 min: ``pytest -m slow tests/test_recovery.py -s``).
+"""Truth recovery on the default card over 20 seeds (the frame-solution issue's and issue
+12's acceptance test; slow: ``pytest -m "slow or calibration" tests/test_recovery.py -s``).
 
 z = (posterior mean - truth in the fit's gauge) / posterior sd over all free latent
 parameters: mean within +-0.05, sd within 0.95..1.05; normalised residual sd, over the
 measurements that exist, within 0.93..1.05 of its degrees-of-freedom expectation
-sqrt(mean(1 - leverage)) in AL and AC.  Measured 2026-12-13 on the observation model of
-then (every AF window 2-D, now ``observations.model = "all_2d"``): z mean +0.040, sd 1.015
-(45008 values); residual sd AL 0.961..0.985, AC 0.964..0.983.  On the "gaia" default (1-D
-faint AF windows + Sky Mapper AC) the raw AC residual sd is ~0.88..0.92: a faint star has 8
-SM AC measurements for its 2 AC parameters; the expectation from the leverages says so.
+sqrt(mean(1 - leverage)) in AL and AC.
 
-The default card's proper-motion prior is weakly informative (1000 mas/yr), so every
-parameter is fixed by the data.  With the population prior of the paper's cards
-(normal, 47 mas/yr: ``--set priors.pm.scale=47``) the same run gives z mean +0.056, sd
-1.088: that prior is informative for faint stars over 24 h and the synthetic field's
-motions are lognormal, not normal, so z-scores against one field's fixed truth are not
-calibrated (docs/gauge.md, "Priors, the gauge and z-scores").
+* ``gaia``, the default card as shipped (1-D faint AF windows + Sky Mapper AC, the
+  population pm prior ``priors.pm.population``, the truth in the posterior-precision metric,
+  docs/gauge.md), measured 2026-12-15 (1404 s on the 2-core VM under load 13-15; ``slow``):
+  z mean +0.0054, sd 1.0092 (45008 values; per block mean/sd: cal_ac -0.002/0.984, cal_al
+  -0.017/1.031, eta0 +0.014/1.058, plate +0.131/0.987, pm_eta +0.005/1.032, pm_zeta
+  +0.000/0.979, zeta0 -0.117/0.978); residual sd / expectation AL 0.985..1.010, AC
+  0.967..1.010. The raw AC residual sd is ~0.88..0.92: a faint star has 8 SM AC
+  measurements for its 2 AC parameters, and the expectation from the leverages says so.
+* ``all_2d`` with the weakly informative 1000 mas/yr pm prior (every AF window 2-D, the
+  observation model before issue 12; the CI calibration check), measured 2026-12-13:
+  z mean +0.040, sd 1.015 (45008 values); residual sd AL 0.961..0.985, AC 0.964..0.983.
 """
 
 import numpy as np
@@ -27,25 +28,20 @@ from diffastro_bayes.infer import fit
 from diffastro_bayes.plate import residuals
 
 
-_GAIA_XFAIL = pytest.mark.xfail(strict=True, reason=(
-    "observations.model = 'gaia' (issue 12), measured 2026-12-15: z mean -0.0016 but sd 0.930 over 45008 values "
-    "(pm_zeta sd 0.678, zeta0 0.887; eta0 0.964, pm_eta 0.989, plate 0.949, cal_al 1.012, cal_ac 0.987); residual "
-    "sd / expectation within bounds. A faint star's AC proper motion from 8 SM measurements (1.6..5 mas) over 24 h "
-    "has a data sd ~1000 mas/yr, so the 1000 mas/yr pm prior, far wider than the simulated population "
-    "(47 mas/yr rms), dominates it and the posterior is too wide for the truth: the premise of this criterion "
-    "(every parameter fixed by the data) no longer holds in AC. Open."))
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("obs_model", [
     # the observation model every earlier figure was measured on: CI keeps it reproducible
     pytest.param("all_2d", marks=pytest.mark.calibration),
-    # the new default (issue 12): on demand, a strict xfail until the AC pm prior question is settled
-    pytest.param("gaia", marks=_GAIA_XFAIL),
+    # the default (issue 12): 1-D faint AF windows + SM AC, the population pm prior
+    pytest.param("gaia"),
 ])
 def test_default_card_z_scores_over_20_seeds(obs_model):
-    card = cards.load_card("default", {"observations": {"model": obs_model}})
-    assert card["priors"]["pm"]["scale"] >= 1000.0  # the premise of the criterion (module doc)
+    if obs_model == "all_2d":  # the earlier model with its weakly informative pm prior (module doc)
+        card = cards.load_card("default", {"observations": {"model": "all_2d"}, "priors": {"pm": {"population": False}}})
+        assert card["priors"]["pm"]["scale"] >= 1000.0
+    else:  # the default card as shipped
+        card = cards.load_card("default")
+        assert card["observations"]["model"] == "gaia" and card["priors"]["pm"]["population"]
     z_all, norm, blocks = [], [], {}
     expected = None
     for seed in range(20):
@@ -56,7 +52,7 @@ def test_default_card_z_scores_over_20_seeds(obs_model):
         for k in est:
             s = np.asarray(sd[k])
             free = s > 0
-            z_all.append(((np.asarray(est[k]) - np.asarray(truth[k]))[free] / s[free]))
+            z_all.append((np.asarray(est[k]) - np.asarray(truth[k]))[free] / s[free])
             blocks.setdefault(k, []).append(z_all[-1])
         re, rz = residuals(res.params, res.data)  # NaN where a direction was not measured
         norm.append((np.nanstd(re / res.data.sigma_eta), np.nanstd(rz / res.data.sigma_zeta)))

@@ -201,37 +201,46 @@ def _distinct_per(group, src, mask, n_groups: int) -> np.ndarray:
 
 def initial_guess(lay: Layout, data: PlateData):
     """Data-only starting point: reference positions from the reference frame (or each
-    star's mean), per-frame affine plates fitted to them, zero pm and calibration."""
+    star's mean), per-frame affine plates fitted to them, zero pm and calibration.
+
+    Only measured values enter: a 1-D window's AC and a Sky Mapper row's AL (stand-ins,
+    ``data.observed`` false) are replaced by the star's mean measured value before
+    projecting, and each direction's means and plate fits use that direction's measured
+    rows only (an SM row's AL stand-in, 0, in the AL plate fit put the start's AL plates
+    of the SM frames far from any solution, where the forecast and the gauge analysis
+    linearise: docs/gauge.md, "The gauge with 1-D faint windows")."""
     src, frame = np.asarray(data.source), np.asarray(data.frame)
     observed = np.asarray(data.observed, bool)
-    # a 1-D window's AC stand-in (0) is replaced by the star's mean measured AC before projecting
     S = lay.n_src
-    z_obs = np.where(observed[:, 1], np.asarray(data.zeta), 0.0)
-    z_mean = np.bincount(src, z_obs, minlength=S) / np.maximum(np.bincount(src, observed[:, 1], minlength=S), 1)
-    zeta = np.where(observed[:, 1], np.asarray(data.zeta), z_mean[src])
+
+    def filled(v, j):  # measured values, the star's mean measured value elsewhere
+        v = np.asarray(v)
+        mean = np.bincount(src, np.where(observed[:, j], v, 0.0), minlength=S) \
+            / np.maximum(np.bincount(src, observed[:, j], minlength=S), 1)
+        return np.where(observed[:, j], v, mean[src])
+
+    eta, zeta = filled(data.eta, 0), filled(data.zeta, 1)
     if lay.plate_coordinates == "field_angles":
-        x, y = np.asarray(data.eta - data.eta_ref), zeta
+        x, y = eta - np.asarray(data.eta_ref), zeta
     else:
-        x, y = (np.asarray(a) for a in to_tangent(data.eta, zeta, data.eta_ref))
-    cnt = np.maximum(np.bincount(src, minlength=S), 1)
-    X = np.bincount(src, x, minlength=S) / cnt
-    Y = np.bincount(src, y, minlength=S) / cnt
-    in0 = (frame == 0) & observed[:, 0]
-    X[src[in0]] = x[in0]
-    in0 = (frame == 0) & observed[:, 1]
-    Y[src[in0]] = y[in0]
+        x, y = (np.asarray(a) for a in to_tangent(eta, zeta, data.eta_ref))
     theta_s = np.zeros((S, lay.ns))
-    theta_s[:, 0], theta_s[:, 1] = X, Y
-    plates = np.zeros((lay.n_frame, lay.n_plate_coef))
+    for j, v in enumerate((x, y)):
+        m = observed[:, j]
+        mean = np.bincount(src[m], v[m], minlength=S) / np.maximum(np.bincount(src[m], minlength=S), 1)
+        in0 = (frame == 0) & m
+        mean[src[in0]] = v[in0]
+        theta_s[:, j] = mean
+    X, Y = theta_s[:, 0], theta_s[:, 1]
+    plates = np.tile(np.array([1.0, 0, 0, 0, 1, 0]), (lay.n_frame, 1))
+    if lay.n_plate_coef > 6:
+        plates = np.pad(plates, ((0, 0), (0, lay.n_plate_coef - 6)))
     for k in range(lay.n_frame):
-        m = frame == k
-        M = np.stack([x[m], y[m], np.ones(m.sum())], 1)
-        if m.sum() >= 3:
-            ca = np.linalg.lstsq(M, X[src[m]], rcond=None)[0]
-            cz = np.linalg.lstsq(M, Y[src[m]], rcond=None)[0]
-            plates[k, :6] = np.concatenate([ca, cz])
-        else:
-            plates[k, :6] = [1, 0, 0, 0, 1, 0]
+        for j, target in ((0, X), (1, Y)):
+            m = (frame == k) & observed[:, j]
+            if m.sum() >= 3:
+                M = np.stack([x[m], y[m], np.ones(m.sum())], 1)
+                plates[k, 3 * j:3 * j + 3] = np.linalg.lstsq(M, target[src[m]], rcond=None)[0]
     theta_g = np.concatenate([plates[1:].reshape(-1), np.zeros(lay.n_cal)])
     return jnp.asarray(theta_s), jnp.asarray(theta_g)
 
@@ -481,25 +490,34 @@ def truth_in_gauge(res: MapResult, truth: xr.Dataset, n_iter: int = 6) -> dict:
 
     The point on the gauge-constraint surface that predicts exactly what the truth
     predicts: a constrained Gauss-Newton fit of the plate model to the truth's own
-    noise-free predictions, started at the truth (flat priors).  Along exactly null
-    directions this changes no prediction; along the nearly null ones it is the
-    closest equivalent point as measured by the data's weights."""
+    noise-free predictions, started at the truth.  Along exactly null directions this
+    changes no prediction; along the nearly null ones it is the closest equivalent point
+    in the metric of the fit's curvature:
+
+    * ``all_2d`` (and a flat ``priors.cal``): flat priors, the data's weights alone (the
+      earlier model's convention; parallax keeps its prior, not a gauge mode);
+    * otherwise (:func:`ac_cal_by_prior`, the default ``"gaia"``): every prior of the fit,
+      centred at the truth, so the metric is the posterior precision ``H = J^T W J + P``.
+      Then ``estimate - truth_in_gauge = K (J^T W e - P theta_true)`` with ``K`` the
+      constrained inverse of ``H``, whose covariance over the noise ``e`` and a truth drawn
+      from the prior is ``K H K = K``, the fit's constrained Laplace covariance: the z-scores
+      are calibrated on every direction the priors regularise, weakly seen or not
+      (docs/gauge.md, "The gauge with 1-D faint windows")."""
     lay = res.layout
     ts, tg = truth_vectors(truth, lay, res.data)
     if len(res.constraints.names) == 0:
         return _unpack(lay, ts, tg)
     pe, pz = _predict(_unpack(lay, ts, tg), res.data, coords=lay.plate_coordinates)
     data_t = res.data._replace(eta=pe, zeta=pz)
-    # flat priors, except for parallax, which is regularised by its prior (not a gauge mode)
-    keep = np.zeros(lay.ns, bool)
-    keep[lay.ns - 1] = lay.parallax
     kind_s, kind_g = np.asarray(res.prior.kind_s), np.asarray(res.prior.kind_g)
-    flat = res.prior._replace(kind_s=np.where(keep[None], kind_s, 0).astype(kind_s.dtype),
-                              kind_g=np.zeros_like(kind_g), walk_prec=0.0 * np.asarray(res.prior.walk_prec))
-    if ac_cal_by_prior(res.card):  # the AC calibration is not a gauge mode: the truth stays where it is
-        ac = np.asarray(_ac_cal_cells(lay))
-        flat = flat._replace(kind_g=np.where(ac, kind_g, 0).astype(kind_g.dtype),
-                             loc_g=np.where(ac, tg, np.asarray(res.prior.loc_g)))
+    keep = np.zeros(lay.ns, bool)  # parallax is regularised by its prior (not a gauge mode), at the prior's mean
+    keep[lay.ns - 1] = lay.parallax
+    if ac_cal_by_prior(res.card):  # the posterior-precision metric: every prior, centred at the truth
+        loc_s = np.where(keep[None], np.asarray(res.prior.loc_s), np.asarray(ts))
+        flat = res.prior._replace(loc_s=loc_s, loc_g=np.asarray(tg), walk_prec=0.0 * np.asarray(res.prior.walk_prec))
+    else:  # flat priors, except for parallax
+        flat = res.prior._replace(kind_s=np.where(keep[None], kind_s, 0).astype(kind_s.dtype),
+                                  kind_g=np.zeros_like(kind_g), walk_prec=0.0 * np.asarray(res.prior.walk_prec))
     for _ in range(n_iter):
         ts, tg, step = solver.gn_step(lay, ts, tg, data_t, res.index, flat, res.constraints.arrays(),
                                       order=getattr(res, "order", elimination.STARS))

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
 
-from diffastro_bayes.cards import ac_cal_by_prior
+from diffastro_bayes.cards import ac_cal_by_prior, prior_scale
 from diffastro_bayes.physics import constants as C
 from diffastro_bayes.plate import Layout, PlateData, predict_local, star_position
 from diffastro_bayes.solver.order import (
@@ -92,7 +92,7 @@ def prior_vectors(card: dict, lay: Layout) -> PriorVec:
     def spec(block, n, loc=0.0):
         q = pr[block]
         return (np.full(n, FAMILY_CODE[q["family"]]), np.broadcast_to(np.asarray(loc, float), (n,)).copy(),
-                np.full(n, q["scale"] * unit[block]), np.full(n, q["df"]))
+                np.full(n, prior_scale(card, block) * unit[block]), np.full(n, q["df"]))
 
     star_blocks = ["positions", "positions"] + ["pm", "pm"] * lay.pm + ["parallax"] * lay.parallax
     s = [spec(b, lay.n_src) for b in star_blocks]
@@ -108,9 +108,11 @@ def prior_vectors(card: dict, lay: Layout) -> PriorVec:
         c = spec("cal", lay.n_cal)
         # per Legendre degree (the coefficients' fastest axis): model.cal_prior_degree_factors,
         # where the AF AC calibration is regularised by this prior (cards.ac_cal_by_prior:
-        # observations.model other than all_2d, a proper priors.cal); all_2d keeps one scale for every degree, so it reproduces the earlier model's
-        # numbers (with the gauge-constrained AC calibration a tighter prior pulls the weakly
-        # seen directions: 20-seed z sd 1.49 with the factors, 1.015 without)
+        # observations.model other than all_2d, a proper priors.cal; fit.truth_in_gauge then pins
+        # the truth with these priors). all_2d keeps one scale for every degree, so it reproduces
+        # the earlier model's numbers (its truth is projected with flat priors, and a tighter prior
+        # there pulls the weakly seen directions away from that truth: 20-seed z sd 1.49 with the
+        # factors, 1.015 without)
         if ac_cal_by_prior(card):
             c[2][:] *= np.tile(np.asarray(card["model"]["cal_prior_degree_factors"], float), lay.n_cal // 3)
         if lay.n_seg > 1:  # segments 1.. hang on the random walk from segment 0 (walk_terms), no own prior

@@ -110,6 +110,11 @@ DEFAULTS: dict[str, Any] = {
         "calibration_drift_mas_per_day": [0.0, 0.0, 0.0],  # per Legendre degree 0, 1, 2
         "calibration_jump_rate_per_day": 0.0,
         "calibration_jump_sigma_mas": [0.0, 0.0, 0.0],  # per Legendre degree 0, 1, 2
+        # the Sky Mapper CCDs' own AC calibration (SM1 preceding FoV, SM2 following; per card row;
+        # Legendre degrees 0..2 in mu, as the AF calibration; docs/physics.md sec. 1): drawn
+        # N(0, sigma^2) per degree [mas] from its own random stream when non-zero; all zero (the
+        # default) = today's truth, where each SM CCD shares its row's AF1 calibration
+        "sm_calibration_sigma_mas": [0.0, 0.0, 0.0],
     },
     "model": {
         "proper_motion": True,
@@ -129,6 +134,10 @@ DEFAULTS: dict[str, Any] = {
         # determine (observations.model = "gaia") get honest z-scores (docs/gauge.md); not applied
         # with observations.model = "all_2d" (one scale for every degree, the earlier model)
         "cal_prior_degree_factors": [1.0, 0.5, 0.25],
+        # Sky Mapper AC calibration unknowns cal_sm (fov = strip SM1/SM2, ccd_row, degree; 2 x rows x 3),
+        # prior priors.cal_sm: false (the default) = today's model, where an SM row takes its row's AF1
+        # AC calibration; needs observations.model = "gaia" and one calibration segment
+        "sm_calibration": False,
         "likelihood": "normal",  # or "student_t"
         "student_t_df": 4.0,
     },
@@ -147,6 +156,11 @@ DEFAULTS: dict[str, Any] = {
         # N(segment s - 1, scale^2) [mas per segment] (a Gaussian random walk; only "normal"),
         # the first segment keeps priors.cal
         "cal_walk": _PRIOR("normal", 0.5),
+        # the Sky Mapper AC calibration (model.sm_calibration) [mas]: the same scale as priors.cal (the
+        # paper's ~2 mas scatter), times model.cal_prior_degree_factors where cards.ac_cal_by_prior
+        # holds (then = the simulated population of truth.sm_calibration_sigma_mas = [2, 1, 0.5] of
+        # models/gaia_smcal.toml; the SM calibration is regularised by this prior, not by the gauge)
+        "cal_sm": _PRIOR("normal", 2.0),
     },
     "targets": {
         # target stars: simulated like every star (same forward model, same noise) but marked
@@ -324,6 +338,10 @@ def validate(card: dict) -> dict:
     for key in ("calibration_drift_mas_per_day", "calibration_jump_sigma_mas"):
         need(len(tr[key]) == 3 and all(v >= 0 for v in tr[key]), f"truth.{key} needs 3 values >= 0 (degrees 0..2)")
     need(tr["calibration_jump_rate_per_day"] >= 0, "truth.calibration_jump_rate_per_day must be >= 0")
+    sm_sig = tr["sm_calibration_sigma_mas"]
+    need(len(sm_sig) == 3 and all(v >= 0 for v in sm_sig), "truth.sm_calibration_sigma_mas needs 3 values >= 0 (degrees 0..2)")
+    need(not any(sm_sig) or card["observations"]["model"] == "gaia",
+         "truth.sm_calibration_sigma_mas needs observations.model = 'gaia' (only it has Sky Mapper rows)")
     bodies = card["effects"]["planet_bodies"]
     known = ("earth", "moon", "jupiter", "saturn")
     need(all(b in known for b in bodies) and len(set(bodies)) == len(bodies),
@@ -336,6 +354,12 @@ def validate(card: dict) -> dict:
     need(m["plate_coordinates"] in ("gnomonic", "field_angles"),
          "model.plate_coordinates must be 'gnomonic' or 'field_angles'")
     need(m["calibration_segment_days"] >= 0, "model.calibration_segment_days must be >= 0 (0: one segment)")
+    if m["sm_calibration"]:
+        need(card["observations"]["model"] == "gaia",
+             "model.sm_calibration needs observations.model = 'gaia' (only it has Sky Mapper rows)")
+        need(m["calibration"], "model.sm_calibration needs model.calibration = true")
+        need(m["calibration_segment_days"] == 0, "model.sm_calibration needs model.calibration_segment_days = 0 "
+             "(the SM calibration is not segmented)")
     need(card["priors"]["cal_walk"]["family"] == "normal", "priors.cal_walk.family must be 'normal' (a Gaussian random walk)")
     for name, prior in card["priors"].items():
         need(prior["family"] in PRIOR_FAMILIES, f"priors.{name}.family must be one of {PRIOR_FAMILIES}")

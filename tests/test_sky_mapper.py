@@ -215,3 +215,220 @@ def test_ac_calibration_by_prior(default_sim, default_card, caplog):
         lay, data, _ = fit.problem(default_sim, default_card)
     assert "prior-dominated" in caplog.text
     assert fit.ccd_counts(lay, data)[1][1].min() < 3
+
+
+# --- the Sky Mapper AC calibration as unknowns (model.sm_calibration) --------------------------------
+
+SM_TRUTH = {"truth": {"sm_calibration_sigma_mas": [2.0, 1.0, 0.5]}}
+"""The SM CCDs' own AC calibration in the truth (the population of models/gaia_smcal.toml)."""
+SMCAL = {**GAIA, **SM_TRUTH, "model": {"sm_calibration": True}}
+
+
+@pytest.fixture(scope="module")
+def smcal_card():
+    return cards.card_from_dict(SMCAL)
+
+
+@pytest.fixture(scope="module")
+def smcal_sim(smcal_card):
+    return simulate.simulate(smcal_card, seed=0)
+
+
+@pytest.fixture(scope="module")
+def smcal_map(smcal_sim, smcal_card):
+    return fit.solve_map(smcal_sim, smcal_card)
+
+
+def _legendre(mu):
+    """L*_0..2 at (mu - 13.5) / 1966, written out (docs/design.md)."""
+    x = (np.asarray(mu) - 13.5) / 1966.0
+    return np.stack([np.ones_like(x), 2 * x - 1, 6 * x * x - 6 * x + 1], -1)
+
+
+def test_sm_calibration_truth(gaia_sim, smcal_sim):
+    """The SM CCDs' own AC calibration comes from a new random stream: every AF measurement,
+    the AF calibration and the catalogue are those of the file without it, bit for bit; an SM
+    row's zeta moves by -(cal_sm - AF1 cal_ac) . L*(mu) (to 1e-3 uas), the SM calibration it
+    now has instead of its row's AF1 one; truth/cal_sm on (fov, ccd_row, degree) in rad.  The
+    default (zero sigma) file has no cal_sm."""
+    cd0, cd1 = gaia_sim["constant_data"], smcal_sim["constant_data"]
+    sm = np.char.startswith(_labels(cd0), "SM")
+    assert np.array_equal(_labels(cd0), _labels(cd1))
+    for var in ("eta", "zeta"):
+        a, b = gaia_sim["observed_data"][var].values, smcal_sim["observed_data"][var].values
+        assert np.array_equal(a[~sm], b[~sm], equal_nan=True), var
+    for var in ("cal_al", "cal_ac", "eta0", "pm_zeta"):
+        assert np.array_equal(gaia_sim["truth"][var].values, smcal_sim["truth"][var].values), var
+    assert "cal_sm" not in gaia_sim["truth"]
+    t = smcal_sim["truth"]["cal_sm"]
+    assert t.dims == ("fov", "ccd_row", "degree") and t.attrs["units"] == "rad"
+    fov, row = cd0["fov_idx"].values[sm], cd0["ccd_row_idx"].values[sm]
+    af1 = gaia_sim["truth"]["cal_ac"].values[fov, row, 0]
+    def crossing_mu(sim):  # the pixel of the crossing: the file's mu is that of the noisy zeta,
+        # an affine function of it on each row (its slope read off the file: pixels per rad)
+        z_obs, mu_obs = sim["observed_data"]["zeta"].values[sm], sim["constant_data"]["mu"].values[sm]
+        slope = np.polyfit(z_obs[row == 0], mu_obs[row == 0], 1)[0]
+        return mu_obs - slope * sim["truth/effects"]["noise_zeta"].values[sm]
+
+    # each calibration at its own file's pixel (the calibration moves the image across the CCD)
+    expected = -(np.sum(t.values[fov, row] * _legendre(crossing_mu(smcal_sim)), -1)
+                 - np.sum(af1 * _legendre(crossing_mu(gaia_sim)), -1))
+    moved = smcal_sim["observed_data"]["zeta"].values[sm] - gaia_sim["observed_data"]["zeta"].values[sm]
+    assert np.max(np.abs(expected)) > 1 * C.MAS2RAD  # a real change
+    np.testing.assert_allclose(moved, expected, rtol=0, atol=1e-3 * C.UAS2RAD)
+
+
+@pytest.fixture(scope="module")
+def smcal_truth(smcal_sim, smcal_card):
+    """The problem of the model with SM calibration unknowns, its priors, and the truth
+    packed in its layout (no solve)."""
+    from diffastro_bayes import solver
+
+    lay, data, idx = fit.problem(smcal_sim, smcal_card)
+    ts, tg = fit.truth_vectors(smcal_sim["truth"].to_dataset(), lay, data)
+    return lay, data, idx, solver.prior_vectors(smcal_card, lay), ts, tg
+
+
+def test_sm_calibration_nests_todays_model(smcal_truth, smcal_sim, gaia_card):
+    """With ``cal_sm`` equal to each row's AF1 AC calibration the model with SM calibration
+    unknowns predicts exactly (bit for bit) what today's model (switch off) predicts; the
+    switch adds 2 strips x rows x 3 degrees unknowns and nothing else; with the true cal_sm
+    the SM rows' AC misfit is at the model's floor (< 2 uas rms), with AF1's it is mas."""
+    from diffastro_bayes.plate import data_from, layout_from, predict, unpack
+
+    lay, data, _, _, ts, tg = smcal_truth
+    off = layout_from(smcal_sim, gaia_card)
+    assert lay.n_global - off.n_global == 2 * lay.n_rows * 3 == 36 and not off.sm_calibration
+    p = dict(unpack(lay, ts, tg))
+    np.testing.assert_array_equal(p["cal_sm"], smcal_sim["truth"]["cal_sm"].values)
+    d_off = data_from(smcal_sim, gaia_card)
+    assert d_off.sm is None and np.array_equal(np.asarray(data.sm), np.char.startswith(
+        _labels(smcal_sim["constant_data"]), "SM"))
+    p_af1 = {**p, "cal_sm": p["cal_ac"][:, :, 0, :]}
+    p_off = {k: v for k, v in p.items() if k != "cal_sm"}
+    for a, b in zip(predict(p_af1, data), predict(p_off, d_off)):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    sm = np.asarray(data.sm)
+    noise = smcal_sim["truth/effects"]["noise_zeta"].values[sm]
+    for q, lo, hi in ((p, 0.0, 2.0), (p_af1, 1000.0, np.inf)):
+        rms = np.sqrt(np.mean((np.asarray(data.zeta)[sm] - noise - np.asarray(predict(q, data)[1])[sm]) ** 2))
+        assert lo <= rms / C.UAS2RAD < hi
+
+
+def test_sm_calibration_log_density_equals_objective(smcal_truth, smcal_card):
+    """The NumPyro model's log density moves with the solver's objective (1e-9 relative)
+    along a step in every block, the SM calibration included; its prior is ``priors.cal_sm``
+    times the degree factors (2 mas x [1, 0.5, 0.25])."""
+    from diffastro_bayes import solver
+    from diffastro_bayes.infer import model
+
+    lay, data, idx, prior, ts0, tg0 = smcal_truth
+    rng = np.random.default_rng(1)
+    ds = 0.05 * C.MAS2RAD * rng.standard_normal(np.shape(ts0))
+    dg = np.zeros(lay.n_global)
+    dg[lay.n_plate:] = 0.05 * C.MAS2RAD * rng.standard_normal(lay.n_cal)
+    pts = [(ts0, tg0), (ts0 + ds, tg0 + dg)]
+    lj = [float(model.log_joint(ts, tg, data, lay, smcal_card)) for ts, tg in pts]
+    ob = [float(solver.objective(lay, ts, tg, data, idx, prior)) for ts, tg in pts]
+    assert abs(lj[1] - lj[0]) > 1.0
+    np.testing.assert_allclose(lj[1] - lj[0], -(ob[1] - ob[0]), rtol=1e-9)
+    sm = slice(lay.n_plate + 2 * lay.n_cal_one, None)
+    np.testing.assert_allclose(np.asarray(prior.scale_g[sm]).reshape(-1, 3),
+                               np.broadcast_to(2.0 * np.array([1.0, 0.5, 0.25]) * C.MAS2RAD, (lay.n_sm_cells, 3)), rtol=1e-12)
+
+
+@pytest.mark.slow
+def test_sm_calibration_fit_file_gauge_and_forecast(smcal_sim, smcal_map, smcal_card, gaia_map):
+    """The fit file carries cal_sm (fov, ccd_row, degree; rad) in every parameter group and its
+    log prior; the SM calibration is regularised by its prior, as the AF AC calibration
+    (``cards.ac_cal_by_prior``), so the truth in the gauge is the simulated one and the gauge
+    constraints are those of the model without it; the Fisher forecast's sd of cal_sm equals
+    the fit's Laplace sd (0.5 %)."""
+    import astropy.units as u
+
+    tree = fit.fit_tree(smcal_sim, smcal_map, n_draws=5)
+    for group in ("posterior", "point_estimate", "laplace_sd", "truth"):
+        v = tree[group]["cal_sm"]
+        assert v.dims[-3:] == ("fov", "ccd_row", "degree") and u.Unit(v.attrs["units"]) == u.rad, group
+    assert "cal_sm" in tree["log_prior"]
+    # the projection onto the constraint surface (flat priors elsewhere) moves it by < 1e-4 sd
+    shift = tree["truth"]["cal_sm"].values - smcal_sim["truth"]["cal_sm"].values
+    assert np.max(np.abs(shift) / tree["laplace_sd"]["cal_sm"].values) < 1e-4
+    assert smcal_map.constraints.names == gaia_map.constraints.names
+    fc = forecast.forecast(smcal_sim, smcal_card)
+    np.testing.assert_allclose(fc.sd["cal_sm"], np.asarray(smcal_map.sd()["cal_sm"]), rtol=5e-3)
+
+
+@pytest.mark.slow
+def test_sm_calibration_adds_no_null_direction(smcal_sim, gaia_card):
+    """Measured by the dense spectrum of the likelihood's Schur complement (the SM calibration
+    with a flat prior): the SM AC calibration unknowns add no direction the data do not see;
+    the exactly null directions (relative eigenvalue < 1e-7; the next is 100x larger) are as many
+    with as without them, alone (38 on this card) and with the AF AC calibration prior the fit
+    reads (22), so no new gauge candidates are needed.  With the SM prior flat the fit applies
+    the same constraints, and dropping any one of them frees a null direction."""
+    import jax.numpy as jnp
+
+    from diffastro_bayes import solver
+    from diffastro_bayes.solver import gauge
+
+    flat_sm = cards.override(gaia_card, ["model.sm_calibration=true", "priors.cal_sm.family=flat"])
+    counts = {}
+    for name, card in (("off", gaia_card), ("on", flat_sm)):
+        lay, data, idx = fit.problem(smcal_sim, card)
+        prior = solver.prior_vectors(card, lay)
+        ts, tg = fit.initial_guess(lay, data)
+        r, Js, Jg = solver.linearize(lay, ts, tg, data, idx)
+        nm = solver.assemble_jit(lay, r, Js, Jg, idx, jnp.ones_like(r))
+        for ac in (False, True):
+            rel = gauge.relative_spectrum(fit.gauge_matrix(lay, nm, ts, prior, ac_cal=ac))
+            k = int(np.sum(rel < 1e-7))
+            assert rel[k] > 50 * rel[k - 1], (name, ac, rel[k - 1 : k + 1])  # a gap (measured: >= 100)
+            counts[name, ac] = k
+    assert counts["on", False] == counts["off", False] and counts["on", True] == counts["off", True]
+    res = fit.solve_map(smcal_sim, flat_sm)
+    names = res.constraints.names
+    assert len(names) == counts["on", True]
+    lay = res.layout
+    nm = fit.gauge_matrix(lay, solver.normal_at(lay, *fit.initial_guess(lay, res.data), res.data, res.index,
+                                                res.prior, fisher=True, with_prior=False),
+                          fit.initial_guess(lay, res.data)[0], res.prior, ac_cal=True)
+    _, Ns, Ng, ds, dg = gauge.null_space_dense(nm, 1e-7)
+    M = np.einsum("ksi,nsi->kn", np.asarray(res.constraints.Cs) * ds[None], Ns) \
+        + (np.asarray(res.constraints.Cg) * dg[None]) @ Ng.T
+    Mn = M / np.linalg.norm(M, axis=1, keepdims=True)
+    sv = np.linalg.svd(Mn, compute_uv=False)
+    assert Mn.shape == (len(names), len(names)) and sv[-1] / sv[0] > 1e-3
+    X = np.linalg.solve(Mn, np.eye(len(names)))  # dropping constraint j frees x_j
+    for j in range(len(names)):
+        assert np.linalg.norm(np.delete(Mn, j, axis=0) @ X[:, j]) < 1e-8 * np.linalg.norm(X[:, j]), names[j]
+
+
+@pytest.mark.parametrize("overrides, needle", [
+    ({"observations": {"model": "all_2d"}, "model": {"sm_calibration": True}}, "model.sm_calibration needs observations"),
+    ({"model": {"sm_calibration": True, "calibration": False}}, "model.sm_calibration needs model.calibration"),
+    ({"model": {"sm_calibration": True, "calibration_segment_days": 0.25}}, "calibration_segment_days = 0"),
+    ({"observations": {"model": "all_2d"}, **SM_TRUTH}, "truth.sm_calibration_sigma_mas needs observations"),
+    ({"truth": {"sm_calibration_sigma_mas": [1.0, -1.0, 0.0]}}, "3 values >= 0"),
+    ({"truth": {"sm_calibration_sigma_mas": [1.0, 1.0]}}, "3 values >= 0"),
+    ({"priors": {"cal_sm": {"scale": 0.0}}}, "priors.cal_sm.scale must be positive"),
+])
+def test_bad_sm_calibration_cards(overrides, needle):
+    with pytest.raises(errors.CardError, match=needle) as err:
+        cards.card_from_dict({**GAIA, **overrides})
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.slow
+def test_sm_calibration_recovered_over_seeds(smcal_card):
+    """The SM AC calibration truth is recovered: over 4 seeds of the tiny card (144
+    coefficients) the z-scores against the truth (prior-regularised: the simulated truth) have
+    mean within +-0.25 and sd 0.8..1.2 (the sd of a 144-value sd is 0.06)."""
+    z = []
+    for seed in range(4):
+        sim = simulate.simulate(smcal_card, seed=seed)
+        res = fit.solve_map(sim, smcal_card)
+        t = fit.truth_in_gauge(res, sim["truth"].to_dataset())
+        z.append(((np.asarray(res.params["cal_sm"]) - np.asarray(t["cal_sm"])) / np.asarray(res.sd()["cal_sm"])).ravel())
+    z = np.concatenate(z)
+    assert abs(z.mean()) < 0.25 and 0.8 < z.std() < 1.2, (z.mean(), z.std())

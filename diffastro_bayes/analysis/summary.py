@@ -49,6 +49,7 @@ BLOCKS = {
     "plate_quad": ("plate_quad", "1/rad", 1.0, False),
     "cal_al": ("cal_al", "µas", C.RAD2UAS, False),
     "cal_ac": ("cal_ac", "µas", C.RAD2UAS, False),
+    "cal_sm": ("cal_sm", "µas", C.RAD2UAS, False),
 }
 """Summary blocks: variable, display unit, factor from the file's units, and whether the
 star's reference position is subtracted first."""

@@ -257,7 +257,7 @@ def draws(tp: TargetProblem, g_draws, s_hat, seed: int = 0, own_noise: bool = Tr
 
 def global_vector(ds: xr.Dataset, lay: Layout, lead: tuple = ()) -> np.ndarray:
     """The frame's global vector(s) (..., G) from a dataset with ``plate`` (frames incl. 0),
-    ``plate_quad``, ``cal_al``, ``cal_ac`` (the order of ``plate.join_global``)."""
+    ``plate_quad``, ``cal_al``, ``cal_ac`` (, ``cal_sm``) (the order of ``plate.join_global``)."""
     n = int(np.prod([ds.sizes[d] for d in lead])) if lead else 1
     plates = np.asarray(ds["plate"].transpose(*lead, "frame", "plate_coeff").values)[..., 1:, :]
     if lay.quadratic:
@@ -267,6 +267,8 @@ def global_vector(ds: xr.Dataset, lay: Layout, lead: tuple = ()) -> np.ndarray:
     if lay.calibration:
         dims = (*lead, "fov", "ccd_row", "ccd_col", "degree")
         parts += [np.asarray(ds[k].transpose(*dims).values).reshape(n, -1) for k in ("cal_al", "cal_ac")]
+        if lay.n_sm_cells:  # model.sm_calibration
+            parts.append(np.asarray(ds["cal_sm"].transpose(*lead, "fov", "ccd_row", "degree").values).reshape(n, -1))
     g = np.concatenate(parts, -1)
     return g if lead else g[0]
 

@@ -45,7 +45,8 @@ from diffastro_bayes.solver import order as elimination
 logger = logging.getLogger(__name__)
 
 UNITS = {"eta0": "rad", "zeta0": "rad", "pm_eta": "rad/d", "pm_zeta": "rad/d", "parallax": "rad",
-         "plate": PLATE_ATTRS["units"], "plate_quad": "1/rad", "cal_al": "rad", "cal_ac": "rad"}
+         "plate": PLATE_ATTRS["units"], "plate_quad": "1/rad", "cal_al": "rad", "cal_ac": "rad",
+         "cal_sm": "rad"}
 """``units`` per latent block (astropy-parsable; the plate coefficients' own units are the
 ``plate_coeff_units`` attribute, see :data:`diffastro_bayes.io.trees.PLATE_UNITS`)."""
 
@@ -180,8 +181,10 @@ def ccd_counts(lay: Layout, data: PlateData):
     row's AF1 CCD, whose calibration it shares."""
     src, observed = np.asarray(data.source), np.asarray(data.observed, bool)
     ccd = lay.ccd_index(data.fov, data.row, data.col)
+    if data.sm is not None:  # model.sm_calibration: an SM row has its own calibration, not AF1's
+        ccd = np.where(np.asarray(data.sm, bool), -1, ccd)
     n_cells = lay.n_ccd
-    n_obs = np.stack([np.bincount(ccd[observed[:, j]], minlength=n_cells) for j in (0, 1)])
+    n_obs = np.stack([np.bincount(ccd[observed[:, j] & (ccd >= 0)], minlength=n_cells) for j in (0, 1)])
     n_stars = np.stack([_distinct_per(ccd, src, observed[:, j], n_cells) for j in (0, 1)])
     return n_obs, n_stars
 
@@ -255,7 +258,7 @@ ac_cal_by_prior = cards.ac_cal_by_prior  # the predicate lives with the card sch
 
 
 def _ac_cal_cells(lay: Layout) -> np.ndarray:
-    """(G,) bool: the AC calibration coefficients in the global vector."""
+    """(G,) bool: the AC calibration coefficients in the global vector (the SM ones included)."""
     g = np.zeros(lay.n_global, bool)
     if lay.calibration:
         g[lay.n_plate + lay.n_cal_one:] = True
@@ -456,6 +459,8 @@ def truth_vectors(truth: xr.Dataset, lay: Layout, data: PlateData | None = None)
     calibration (``cal_al_frame``, ``cal_ac_frame``) enters as its mean over each model
     segment's observations (``data``), or over all of them for one segment."""
     p = {k: np.asarray(truth[k].values) for k in ("eta0", "zeta0", "pm_eta", "pm_zeta", "parallax", "cal_al", "cal_ac")}
+    if lay.n_sm_cells:  # the SM AC calibration: the truth's own, or (truth without one) its row's AF1 one
+        p["cal_sm"] = np.asarray(truth["cal_sm"].values) if "cal_sm" in truth else p["cal_ac"][:, :, 0, :]
     if "cal_al_frame" in truth and data is not None:
         frame = np.asarray(data.frame)
         seg = np.asarray(data.segment) if data.segment is not None else np.zeros_like(frame)
@@ -518,6 +523,8 @@ def _dims(name, lay):
         return ("frame", "plate_coeff")
     if name == "plate_quad":
         return ("frame", "quad_coeff")
+    if name == "cal_sm":  # fov: the strip (SM1 preceding, SM2 following)
+        return ("fov", "ccd_row", "degree")
     return ("segment",) * (lay.n_seg > 1) + ("fov", "ccd_row", "ccd_col", "degree")
 
 

@@ -147,7 +147,7 @@ def _model(data: PlateData, lay: Layout, prior: solver.PriorVec, t_df, obs: bool
     with numpyro.plate("source", lay.n_src):
         stars = [numpyro.sample(n, priors[n]) for n in lay.star_names()]
     parts = {}
-    for name in ("plate", "plate_quad", "cal_al", "cal_ac"):
+    for name in ("plate", "plate_quad", "cal_al", "cal_ac", "cal_sm"):
         if name in priors:
             d = priors[name]
             parts[name] = numpyro.sample(site_name(name), d.to_event(len(d.batch_shape)))

@@ -338,12 +338,15 @@ def pack_draws(lay: Layout, p: dict) -> np.ndarray:
     glob = [plates.reshape(lead + (-1,))]
     if lay.calibration:
         glob += [parts["cal_al"].reshape(lead + (-1,)), parts["cal_ac"].reshape(lead + (-1,))]
+        if lay.n_sm_cells:
+            glob.append(parts["cal_sm"].reshape(lead + (-1,)))
     return np.concatenate([star] + glob, -1)
 
 
 def _global_names(lay: Layout):
-    return [n for n in ("plate", "plate_quad", "cal_al", "cal_ac")
-            if n == "plate" or (n == "plate_quad" and lay.quadratic) or (n.startswith("cal") and lay.calibration)]
+    return [n for n in ("plate", "plate_quad", "cal_al", "cal_ac", "cal_sm")
+            if n == "plate" or (n == "plate_quad" and lay.quadratic) or (n in ("cal_al", "cal_ac") and lay.calibration)
+            or (n == "cal_sm" and lay.n_sm_cells)]
 
 
 # --- the fit DataTree -------------------------------------------------------------------------------

@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 import xarray as xr
 
-from diffastro_bayes.io.trees import observed_mask
+from diffastro_bayes.io.trees import observed_mask, sky_mapper_mask
 from diffastro_bayes.physics import instrument
 from diffastro_bayes.physics.geometry import from_tangent, rotate
 
@@ -67,6 +67,7 @@ class Layout(NamedTuple):
     quadratic: bool = False
     plate_coordinates: str = "gnomonic"  # one of PLATE_COORDINATES
     n_seg: int = 1  # calibration time segments (model.calibration_segment_days; 1 = today's model)
+    sm_calibration: bool = False  # Sky Mapper AC calibration unknowns cal_sm (model.sm_calibration)
 
     @property
     def ns(self) -> int:
@@ -97,8 +98,40 @@ class Layout(NamedTuple):
         return self.n_cal_cells * 3
 
     @property
+    def n_sm_cells(self) -> int:
+        """Sky Mapper calibration cells (SM1 preceding, SM2 following) x row, AC only
+        (``model.sm_calibration``; 0 without)."""
+        return 2 * self.n_rows if self.sm_calibration and self.calibration else 0
+
+    @property
     def n_cal(self) -> int:
-        return 2 * self.n_cal_one if self.calibration else 0
+        """Calibration coefficients: AL and AC of the AF CCDs, then the SM AC ones (``cal_sm``)."""
+        return 2 * self.n_cal_one + 3 * self.n_sm_cells if self.calibration else 0
+
+    def sm_index(self, fov, row, degree=0):
+        """Index in ``theta_g`` of SM AC calibration coefficient ``degree`` of (strip = ``fov``, row)."""
+        return self.n_plate + 2 * self.n_cal_one + 3 * (np.asarray(fov) * self.n_rows + np.asarray(row)) + degree
+
+    def cal_cells_gidx(self) -> np.ndarray:
+        """(n_cal_cells + n_sm_cells, 2, 3): index in ``theta_g`` of (cell, direction, degree),
+        the AF cells (segment, CCD) first, then the SM cells (strip, row), whose AL entries are
+        ``n_global`` (no parameter: SM measures AC only)."""
+        M = self.n_cal_cells
+        cell = np.arange(M)[:, None, None]
+        af = self.n_plate + np.arange(2)[None, :, None] * self.n_cal_one + 3 * cell + np.arange(3)[None, None, :]
+        k = np.arange(self.n_sm_cells)
+        sm = np.stack([np.full((len(k), 3), self.n_global),
+                       self.n_plate + 2 * self.n_cal_one + 3 * k[:, None] + np.arange(3)[None]], 1)
+        return np.concatenate([af, sm.reshape(-1, 2, 3)]).astype(np.int64)
+
+    def cal_keep(self):
+        """With SM cells: which entries of the cells' (direction, cell, degree) order are
+        parameters, in ``theta_g``'s calibration order (AF AL, AF AC, SM AC); None without."""
+        if not self.n_sm_cells:
+            return None
+        M, Ms = self.n_cal_cells, self.n_sm_cells
+        ext = np.arange(2 * 3 * (M + Ms)).reshape(2, M + Ms, 3)
+        return np.concatenate([ext[0, :M].ravel(), ext[1].ravel()])
 
     @property
     def n_global(self) -> int:
@@ -150,6 +183,7 @@ class PlateData(NamedTuple):
     observed: jax.Array  # (obs, 2) bool: AL, AC measured (io.observed_mask); where false, the
     #   angle is 0 and its sigma 1 here (finite stand-ins the likelihood never uses)
     segment: jax.Array | None = None  # (obs,) calibration time segment of the frame (None: all 0)
+    sm: jax.Array | None = None  # (obs,) bool: a Sky Mapper row, with model.sm_calibration (None: without)
 
 
 def frame_segments(frame_t, days: float) -> np.ndarray:
@@ -179,7 +213,7 @@ def layout_from(tree: xr.DataTree, card: dict) -> Layout:
     return Layout(
         n_src=cd.sizes["source"], n_frame=cd.sizes["frame"], n_rows=cd.sizes["ccd_row"], n_cols=cd.sizes["ccd_col"],
         pm=m["proper_motion"], parallax=m["parallax"], calibration=m["calibration"], quadratic=m["quadratic"],
-        plate_coordinates=m["plate_coordinates"], n_seg=n_seg,
+        plate_coordinates=m["plate_coordinates"], n_seg=n_seg, sm_calibration=m["sm_calibration"],
     )
 
 
@@ -230,6 +264,7 @@ def data_from(tree: xr.DataTree, card: dict | None = None) -> PlateData:
         observed=jnp.asarray(mask),
         segment=jnp.asarray(frame_segments(g("frame_t"), card["model"]["calibration_segment_days"]
                                            if card is not None and card["model"]["calibration"] else 0.0)[frame]),
+        sm=jnp.asarray(sky_mapper_mask(cd)) if card is not None and card["model"]["sm_calibration"] else None,
     )
 
 
@@ -247,7 +282,9 @@ def split_global(lay: Layout, theta_g) -> dict:
     if lay.calibration:
         shape = lay.cal_shape
         p["cal_al"] = theta_g[lay.n_plate : lay.n_plate + lay.n_cal_one].reshape(shape)
-        p["cal_ac"] = theta_g[lay.n_plate + lay.n_cal_one :].reshape(shape)
+        p["cal_ac"] = theta_g[lay.n_plate + lay.n_cal_one : lay.n_plate + 2 * lay.n_cal_one].reshape(shape)
+        if lay.n_sm_cells:
+            p["cal_sm"] = theta_g[lay.n_plate + 2 * lay.n_cal_one :].reshape(2, lay.n_rows, 3)
     return p
 
 
@@ -259,6 +296,8 @@ def join_global(lay: Layout, parts: dict):
     g = [plates.reshape(-1)]
     if lay.calibration:
         g += [jnp.asarray(parts["cal_al"]).reshape(-1), jnp.asarray(parts["cal_ac"]).reshape(-1)]
+        if lay.n_sm_cells:
+            g.append(jnp.asarray(parts["cal_sm"]).reshape(-1))
     return jnp.concatenate(g)
 
 
@@ -289,7 +328,7 @@ def pack(lay: Layout, p: dict):
         cols += [p["parallax"]]
     theta_s = jnp.stack([jnp.asarray(c) for c in cols], axis=1)
     free = {k: jnp.asarray(v)[1:] if k in ("plate", "plate_quad") else v
-            for k, v in p.items() if k in ("plate", "plate_quad", "cal_al", "cal_ac")}
+            for k, v in p.items() if k in ("plate", "plate_quad", "cal_al", "cal_ac", "cal_sm")}
     return theta_s, join_global(lay, free)
 
 
@@ -383,6 +422,8 @@ def predict(p: dict, data: PlateData, coords: str = "gnomonic"):
         cc = p["cal_ac"][data.fov, data.row, data.col]
     else:
         ca = cc = jnp.zeros_like(data.leg)
+    if "cal_sm" in p:  # Sky Mapper rows: their strip's own AC calibration (model.sm_calibration)
+        cc = jnp.where(data.sm[:, None], p["cal_sm"][data.fov, data.row], cc)
     return predict_local(X, Y, p["plate"][data.frame], quad, ca, cc, data.leg, data.eta_ref, data.spin, coords)
 
 

@@ -371,6 +371,18 @@ def draw_calibration(card, rng):
     return rng.normal(size=shape) * sig, rng.normal(size=shape) * sig
 
 
+def draw_sm_calibration(card, rng):
+    """The Sky Mapper CCDs' own true AC calibration (strip = fov (SM1 preceding, SM2
+    following), ccd_row, degree) [rad], drawn ``N(0, sigma_r^2)`` per Legendre degree
+    (``truth.sm_calibration_sigma_mas``) from its own stream ``rng``; None where that
+    sigma is zero (the default: an SM CCD then shares its row's AF1 calibration) or the
+    calibration effect is off."""
+    sig = np.asarray(card["truth"]["sm_calibration_sigma_mas"], float) * C.MAS2RAD
+    if not card["effects"]["calibration"] or not np.any(sig):
+        return None
+    return rng.normal(size=(2, len(card["instrument"]["ccd_rows"]), 3)) * sig
+
+
 def drift_on(card) -> bool:
     """Whether the card's truth has a time-dependent calibration."""
     tr = card["truth"]
@@ -496,10 +508,10 @@ def simulate(card: dict | None = None, seed: int = 0, *, catalogue=None, gmag=No
     """
     card = cards.default_card() if card is None else card
     ss = np.random.SeedSequence(int(seed))
-    # streams: catalogue, calibration, noise, attitude, targets, calibration drift (spawn keys
-    # 0..5: adding a stream leaves the earlier ones, hence every file without attitude errors,
-    # targets or drift, unchanged)
-    rng_cat, rng_cal, rng_noise, rng_att, rng_tgt, rng_drift = (np.random.default_rng(s) for s in ss.spawn(6))
+    # streams: catalogue, calibration, noise, attitude, targets, calibration drift, Sky Mapper
+    # calibration (spawn keys 0..6: adding a stream leaves the earlier ones, hence every file
+    # without attitude errors, targets, drift or SM calibration, unchanged)
+    rng_cat, rng_cal, rng_noise, rng_att, rng_tgt, rng_drift, rng_sm = (np.random.default_rng(s) for s in ss.spawn(7))
     law = scanning.build_scan(card)
     if catalogue is None and not card["scenario"]["catalogue"]:  # refuse a field too big for this machine first
         memory.check(memory.estimate_simulation(memory.expected_stars(card["scenario"]), law.n_frames))
@@ -564,8 +576,11 @@ def simulate(card: dict | None = None, seed: int = 0, *, catalogue=None, gmag=No
     strip = law.frame_col[frame] + 2  # index into instrument.STRIPS (AF1 = 2)
     ac_observed = ac_measured(card, cat.gmag[source])
     n_af = len(frame)
+    cal_sm = None  # the SM CCDs' own AC calibration (truth.sm_calibration_sigma_mas), if any
     if card["observations"]["model"] == "gaia":  # one SM observation per star and transit, appended
-        sm = sky_mapper(law, stars, cal_al, cal_ac, frame, source, state, bodies, rows, flags, att_frames)
+        cal_sm = draw_sm_calibration(card, rng_sm)
+        cal_ac_sm = cal_ac if cal_sm is None else np.concatenate([cal_sm[:, :, None], cal_ac[:, :, 1:]], axis=2)
+        sm = sky_mapper(law, stars, cal_al, cal_ac_sm, frame, source, state, bodies, rows, flags, att_frames)
         n_sm = len(sm["frame"])
         out = {k: np.concatenate([v, sm[k]]) for k, v in out.items()}  # (sm["drift"] below)
         frame, source = np.concatenate([frame, sm["frame"]]), np.concatenate([source, sm["source"]])
@@ -604,6 +619,8 @@ def simulate(card: dict | None = None, seed: int = 0, *, catalogue=None, gmag=No
                    cal_al, cal_ac, zeta_ref, state, flags, bodies, att_frames,
                    ref=~is_target[source], orbit_shift=effects.get("orbit"), drift=drift)
     plx_factor = truth.pop("plx_factor")
+    if cal_sm is not None:
+        truth["cal_sm"] = cal_sm
     if cal_frame is not None:  # the per-frame truth; cal_al / cal_ac: its mean over the frames
         truth.update(cal_al_frame=cal_frame[0], cal_ac_frame=cal_frame[1], cal_al=cal_frame[0].mean(axis=0),
                      cal_ac=cal_frame[1].mean(axis=0), calibration_jump_t=cal_frame[2])
@@ -641,10 +658,13 @@ def sky_mapper(law, stars, cal_al, cal_ac, frame, source, state, bodies, rows, f
     the preceding FoV, SM2 in the following, at the SM strip's nominal AL angle
     (:func:`physics.instrument.sm_eta`, UNVERIFIED).  Each belongs to its transit's AF1 frame
     (``frame``), so that ``eta`` = SM line + omega (t - AF1 frame epoch) is the star's AL angle
-    at that frame's epoch, as for AF1.  The SM CCD of each row and FoV has no calibration of
-    its own: it shares that row's AF1 calibration (``col`` 0), in the truth as in the model
-    (docs/physics.md sec. 1).  An SM crossing off the calibrated rows (or in a row gap) is dropped.
-    Returns the :func:`forward` dict plus ``frame`` and ``source``."""
+    at that frame's epoch, as for AF1.  The calibration applied is that of the row's AF1 CCD
+    (``col`` 0) in ``cal_al``, ``cal_ac`` (the constant draw, also when the AF truth drifts
+    in time): by default the SM CCD shares it; with ``truth.sm_calibration_sigma_mas`` the
+    caller passes ``cal_ac`` with column 0 replaced by the SM CCDs' own AC calibration
+    (:func:`draw_sm_calibration`; SM AL, not measured, keeps AF1's: it only moves the crossing
+    time, by ~1e-5 s) (docs/physics.md sec. 1).  An SM crossing off the calibrated rows (or in a
+    row gap) is dropped.  Returns the :func:`forward` dict plus ``frame`` and ``source``."""
     af1 = np.full(int(law.frame_transit.max()) + 1, -1)
     af1[law.frame_transit[law.frame_col == 0]] = np.flatnonzero(law.frame_col == 0)
     pairs = np.unique(np.stack([law.frame_transit[frame], source], 1), axis=0)
@@ -823,6 +843,9 @@ def _build_tree(card, seed, law, cat, out, frame, source, row_i, eta_obs, zeta_o
             **({k: _var(("frame", *cal_dims), truth[k], "rad", long_name="true calibration at the frame epoch "
                         "(time-dependent: truth.calibration_drift_mas_per_day, _jump_*); cal_al, cal_ac are its mean")
                 for k in ("cal_al_frame", "cal_ac_frame") if k in truth}),
+            **({"cal_sm": _var(("fov", "ccd_row", "degree"), truth["cal_sm"], "rad",
+                               long_name="true Sky Mapper AC calibration (fov: SM1 preceding, SM2 following)")}
+               if "cal_sm" in truth else {}),
             **({"calibration_jump_t": _var("calibration_jump", truth["calibration_jump_t"], "d",
                                            long_name="epochs of the calibration jumps")}
                if "calibration_jump_t" in truth else {}),

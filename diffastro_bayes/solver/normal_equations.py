@@ -78,6 +78,7 @@ class Index(NamedTuple):
     gidx: jax.Array  # (obs, n_local_global)
     frame: jax.Array  # (obs,) frame index (0 = the reference frame)
     ccd: jax.Array  # (obs,) calibration cell: segment * n_ccd + (fov * n_rows + row) * n_cols + col
+    #   (an SM row with model.sm_calibration: n_cal_cells + fov * n_rows + row)
 
 
 # --- priors -----------------------------------------------------------------------------
@@ -87,7 +88,7 @@ def prior_vectors(card: dict, lay: Layout) -> PriorVec:
     """Per-parameter prior arrays from the card's ``[priors]`` (units: see cards.DEFAULTS)."""
     pr = card["priors"]
     unit = {"positions": C.AS2RAD, "pm": C.MASYR2RADDAY, "parallax": C.MAS2RAD, "plate_linear": 1.0,
-            "plate_offset": C.AS2RAD, "plate_quad": 1.0, "cal": C.MAS2RAD}
+            "plate_offset": C.AS2RAD, "plate_quad": 1.0, "cal": C.MAS2RAD, "cal_sm": C.MAS2RAD}
 
     def spec(block, n, loc=0.0):
         q = pr[block]
@@ -113,6 +114,12 @@ def prior_vectors(card: dict, lay: Layout) -> PriorVec:
         # seen directions: 20-seed z sd 1.49 with the factors, 1.015 without)
         if ac_cal_by_prior(card):
             c[2][:] *= np.tile(np.asarray(card["model"]["cal_prior_degree_factors"], float), lay.n_cal // 3)
+        if lay.n_sm_cells:  # the SM AC calibration (model.sm_calibration): its own prior, priors.cal_sm
+            n_sm = 3 * lay.n_sm_cells
+            sm = list(spec("cal_sm", n_sm))
+            if ac_cal_by_prior(card):
+                sm[2] = sm[2] * np.tile(np.asarray(card["model"]["cal_prior_degree_factors"], float), lay.n_sm_cells)
+            c = tuple(np.concatenate([a[:-n_sm], b]) for a, b in zip(c, sm))
         if lay.n_seg > 1:  # segments 1.. hang on the random walk from segment 0 (walk_terms), no own prior
             later = (np.arange(lay.n_cal) % lay.n_cal_one) >= lay.n_ccd * 3
             c = (np.where(later, FLAT, c[0]), *c[1:])
@@ -191,7 +198,11 @@ def build_index(lay: Layout, data: PlateData) -> Index:
     ccd = lay.ccd_index(data.fov, data.row, data.col)
     if lay.n_seg > 1:  # cells (segment, CCD): each frame's calibration is its segment's
         ccd = ccd + lay.n_ccd * np.asarray(data.segment)
-    if lay.calibration:
+    if lay.n_sm_cells:  # Sky Mapper rows: their strip's cell (after the AF cells), AC only
+        sm = np.asarray(data.sm, bool)
+        ccd = np.where(sm, lay.n_cal_cells + np.asarray(data.fov) * lay.n_rows + np.asarray(data.row), ccd)
+        parts.append(lay.cal_cells_gidx()[ccd].reshape(len(ccd), 6))
+    elif lay.calibration:
         cal = lay.n_plate + 3 * ccd[:, None] + np.arange(3)[None]
         parts += [cal, cal + lay.n_cal_one]
     return Index(src=jnp.asarray(data.source), gidx=jnp.asarray(np.concatenate(parts, axis=1), dtype=jnp.int64),
@@ -285,6 +296,10 @@ def _global_vector(lay: Layout, v, idx: Index):
     plate = seg(v[:, :nc], idx.frame, num_segments=F)[1:].reshape(lay.n_plate, *tail)
     if not lay.calibration:
         return plate
+    if lay.n_sm_cells:  # the SM cells' AL entries are no parameters (cal_keep drops them)
+        M = M + lay.n_sm_cells
+        cal = seg(v[:, nc:], idx.ccd, num_segments=M).reshape(M, 2, 3, *tail)
+        return jnp.concatenate([plate, jnp.moveaxis(cal, 1, 0).reshape(6 * M, *tail)[lay.cal_keep()]])
     cal = seg(v[:, nc:], idx.ccd, num_segments=M).reshape(M, 2, 3, *tail)
     return jnp.concatenate([plate, jnp.moveaxis(cal, 1, 0).reshape(lay.n_cal, *tail)])
 
@@ -318,7 +333,7 @@ def _block_sums(lay: Layout, r, Js, Jg, idx: Index, w):
     BP = seg(sg[:, :, :nc], idx.src * F + idx.frame, num_segments=S * F)
     if not lay.calibration:
         return D, gs, gg, PP, BP
-    M = lay.n_cal_cells  # (segment, CCD) cells
+    M = lay.n_cal_cells + lay.n_sm_cells  # (segment, CCD) cells, then the SM cells (model.sm_calibration)
     CC = seg(gl[:, nc:, nc:], idx.ccd, num_segments=M)
     PC = seg(gl[:, :nc, nc:], idx.frame * M + idx.ccd, num_segments=F * M)
     BC = seg(sg[:, :, nc:], idx.src * M + idx.ccd, num_segments=S * M)
@@ -366,14 +381,18 @@ def assemble(lay: Layout, r, Js, Jg, idx: Index, w, order: str = STARS) -> Norma
     PP = PP[1:]  # (F-1, nc, nc)
     BP = BP.reshape(S, F, ns, nc)[:, 1:]
     if lay.calibration:
-        M, ncal = lay.n_cal_cells, lay.n_cal
-        # calibration order: direction (AL, AC), cell (segment, CCD), degree
+        M, ncal = lay.n_cal_cells + lay.n_sm_cells, lay.n_cal
+        keep = lay.cal_keep()  # with SM cells: their AL entries dropped
+        ext = 6 * M if keep is not None else ncal
+        # calibration order: direction (AL, AC), cell (segment, CCD; then SM strip, row), degree
         CC = sums[5].reshape(M, 2, 3, 2, 3)
-        CC = jnp.einsum("cakbl,ce->ackbel", CC, jnp.eye(M)).reshape(ncal, ncal)
+        CC = jnp.einsum("cakbl,ce->ackbel", CC, jnp.eye(M)).reshape(ext, ext)
         PC = sums[6].reshape(F, M, nc, 2, 3)[1:]
-        PC = jnp.transpose(PC, (0, 2, 3, 1, 4)).reshape(F - 1, nc, ncal)
+        PC = jnp.transpose(PC, (0, 2, 3, 1, 4)).reshape(F - 1, nc, ext)
         BC = sums[7].reshape(S, M, ns, 2, 3)
-        BC = jnp.transpose(BC, (0, 2, 3, 1, 4)).reshape(S, ns, ncal)
+        BC = jnp.transpose(BC, (0, 2, 3, 1, 4)).reshape(S, ns, ext)
+        if keep is not None:
+            CC, PC, BC = CC[keep][:, keep], PC[..., keep], BC[..., keep]
     if order != STARS:  # frames first: E = plates, R = (stars, calibration)
         Dr = jnp.einsum("sij,st->sitj", D, jnp.eye(S)).reshape(S * ns, S * ns)  # block diagonal
         Be = jnp.transpose(BP, (1, 3, 0, 2)).reshape(F - 1, nc, S * ns)

@@ -423,7 +423,10 @@ def test_bad_sm_calibration_cards(overrides, needle):
 def test_sm_calibration_recovered_over_seeds(smcal_card):
     """The SM AC calibration truth is recovered: over 4 seeds of the tiny card (144
     coefficients) the z-scores against the truth (prior-regularised: the simulated truth) have
-    mean within +-0.25 and sd 0.8..1.2 (the sd of a 144-value sd is 0.06)."""
+    mean within +-0.25 and sd 0.8..1.2 (the sd of a 144-value sd is 0.06; the z of one seed are
+    correlated through the weakly seen AC row-common patterns, so their mean scatters by ~0.13
+    per seed).  Measured: mean -0.20, sd 1.05 (seeds: -0.17 / 1.01, -0.26 / 1.23, -0.35 / 0.98,
+    -0.03 / 0.92); fitted to noise-free data the estimate equals the truth to < 0.005 sd."""
     z = []
     for seed in range(4):
         sim = simulate.simulate(smcal_card, seed=seed)

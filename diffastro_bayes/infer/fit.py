@@ -178,7 +178,8 @@ def ccd_counts(lay: Layout, data: PlateData):
     """Measurements and distinct stars per calibration CCD and direction: two (2, n_ccd)
     integer arrays (row 0 AL, row 1 AC; CCDs in :meth:`plate.Layout.ccd_index` order),
     counting only what was measured (``data.observed``); a Sky Mapper row counts on its
-    row's AF1 CCD, whose calibration it shares."""
+    row's AF1 CCD, whose calibration it shares (with ``model.sm_calibration``, ``data.sm``
+    set, on none: the SM CCD has its own)."""
     src, observed = np.asarray(data.source), np.asarray(data.observed, bool)
     ccd = lay.ccd_index(data.fov, data.row, data.col)
     if data.sm is not None:  # model.sm_calibration: an SM row has its own calibration, not AF1's

@@ -19,13 +19,12 @@ sqrt(mean(1 - leverage)) in AL and AC.
   z mean +0.040, sd 1.015 (45008 values); residual sd AL 0.961..0.985, AC 0.964..0.983.
 """
 
+import _small_fits
 import numpy as np
 import pytest
 
-from diffastro_bayes import cards, simulate
+from diffastro_bayes import cards
 from diffastro_bayes.analysis import forecast
-from diffastro_bayes.infer import fit
-from diffastro_bayes.plate import residuals
 
 
 @pytest.mark.slow
@@ -42,36 +41,20 @@ def test_default_card_z_scores_over_20_seeds(obs_model):
     else:  # the default card as shipped
         card = cards.load_card("default")
         assert card["observations"]["model"] == "gaia" and card["priors"]["pm"]["population"]
-    z_all, norm, blocks = [], [], {}
-    expected = None
-    for seed in range(20):
-        sim = simulate.simulate(card, seed=seed)
-        res = fit.solve_map(sim, card)
-        truth = fit.truth_in_gauge(res, sim["truth"].to_dataset())
-        est, sd = res.params, res.sd()
-        for k in est:
-            s = np.asarray(sd[k])
-            free = s > 0
-            z_all.append((np.asarray(est[k]) - np.asarray(truth[k]))[free] / s[free])
-            blocks.setdefault(k, []).append(z_all[-1])
-        re, rz = residuals(res.params, res.data)  # NaN where a direction was not measured
-        norm.append((np.nanstd(re / res.data.sigma_eta), np.nanstd(rz / res.data.sigma_zeta)))
-        if expected is None:
-            # residual / sigma keeps the variance 1 - h (leverage h, from the Fisher forecast), over
-            # the measurements that exist: with 1-D faint windows a faint star has 8 SM AC
-            # measurements for its 2 AC parameters, so the AC expectation is ~0.9, not ~1
-            h = forecast.forecast(sim, card).leverage
-            ok = np.asarray(res.data.observed)
-            expected = np.array([np.sqrt(np.mean(1.0 - h[ok[:, j], j])) for j in (0, 1)])
-    z = np.concatenate(z_all)
-    norm = np.array(norm)
+    rec = _small_fits.recover(card, range(20))
+    z, norm = rec.z, rec.norm
+    # residual / sigma keeps the variance 1 - h (leverage h, from the Fisher forecast), over
+    # the measurements that exist: with 1-D faint windows a faint star has 8 SM AC
+    # measurements for its 2 AC parameters, so the AC expectation is ~0.9, not ~1
+    sim, res = rec.first
+    h = forecast.forecast(sim, card).leverage
+    ok = np.asarray(res.data.observed)
+    expected = np.array([np.sqrt(np.mean(1.0 - h[ok[:, j], j])) for j in (0, 1)])
     print(f"\ndefault card, observations.model = {obs_model}, 20 seeds: {z.size} free-parameter z-scores: mean {z.mean():+.4f}, sd {z.std():.4f}; "
           f"normalised residual sd AL {norm[:, 0].min():.3f}..{norm[:, 0].max():.3f}, "
           f"AC {norm[:, 1].min():.3f}..{norm[:, 1].max():.3f} (degrees-of-freedom expectation AL {expected[0]:.3f}, "
           f"AC {expected[1]:.3f})")
-    for k, v in blocks.items():
-        b = np.concatenate(v)
-        print(f"  {k}: {b.size} z-scores, mean {b.mean():+.3f}, sd {b.std():.3f}")
+    print("\n".join(rec.block_lines()))
     assert np.all((0.93 < norm / expected) & (norm / expected < 1.05))
     assert abs(z.mean()) < 0.05
     assert 0.95 < z.std() < 1.05

@@ -443,3 +443,19 @@ def test_sm_calibration_recovered_over_seeds(smcal_card):
         z.append(((np.asarray(res.params["cal_sm"]) - np.asarray(t["cal_sm"])) / np.asarray(res.sd()["cal_sm"])).ravel())
     z = np.concatenate(z)
     assert abs(z.mean()) < 0.25 and 0.8 < z.std() < 1.2, (z.mean(), z.std())
+
+
+def test_summary_reference_positions_on_gaia_data(gaia_sim, gaia_map):
+    """``diffastro summary``'s reference positions come from measured values only (a 1-D
+    window has no AC, a Sky Mapper row no AL: both NaN in the file), as the MAP's start
+    does: finite for every star, equal to ``fit.initial_guess``, and the star blocks of the
+    summary finite (they were NaN on every "gaia" fit)."""
+    from diffastro_bayes.analysis import summary
+
+    X, Y = summary.reference_positions(gaia_sim)
+    ts0, _ = fit.initial_guess(gaia_map.layout, gaia_map.data)
+    assert np.all(np.isfinite(X)) and np.all(np.isfinite(Y))
+    np.testing.assert_allclose(X, np.asarray(ts0)[:, 0], rtol=0, atol=1e-15)  # rad: 2e-10 µas
+    np.testing.assert_allclose(Y, np.asarray(ts0)[:, 1], rtol=0, atol=1e-15)
+    tab = summary.summary(fit.fit_tree(gaia_sim, gaia_map, n_draws=10)).set_index("block")
+    assert np.all(np.isfinite(tab.loc[["eta0", "zeta0", "pm_eta", "pm_zeta"], ["mean", "sd_median"]].to_numpy()))

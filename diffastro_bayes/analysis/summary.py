@@ -80,21 +80,17 @@ def _posterior(tree: xr.DataTree) -> xr.Dataset:
 
 
 def reference_positions(tree: xr.DataTree) -> tuple[np.ndarray, np.ndarray]:
-    """Each star's reference position [rad]: the gnomonic coordinates (about the
-    reference frame's field centre) of its observation in frame 0, or of the mean of its
-    observations where it has none there -- as ``fit.initial_guess`` starts the MAP."""
-    from diffastro_bayes.physics.geometry import to_tangent
+    """Each star's reference position [rad], as ``fit.initial_guess`` starts the MAP
+    (:func:`diffastro_bayes.infer.fit.reference_positions`): its measured position in frame
+    0, or the mean of its measured observations where it has none there, per direction (a
+    1-D window has no AC and a Sky Mapper row no AL), in the fit's plate coordinates."""
+    from diffastro_bayes.infer import fit
+    from diffastro_bayes.plate import data_from
 
-    od, cd = tree["observed_data"], tree["constant_data"]
-    frame = np.asarray(cd["frame_idx"].values)
-    src = np.asarray(cd["source_idx"].values)
-    eta_ref = np.asarray(cd["frame_eta_ref"].values)[frame]
-    x, y = (np.asarray(a) for a in to_tangent(np.asarray(od["eta"].values), np.asarray(od["zeta"].values), eta_ref))
-    n = cd.sizes["source"]
-    cnt = np.maximum(np.bincount(src, minlength=n), 1)
-    X, Y = np.bincount(src, x, minlength=n) / cnt, np.bincount(src, y, minlength=n) / cnt
-    in0 = frame == 0
-    X[src[in0]], Y[src[in0]] = x[in0], y[in0]
+    d = data_from(tree)  # the model's view of the file: masks, the SM rows' known AC drift removed
+    coords = fit.recorded_card(tree)["model"]["plate_coordinates"] if tree.attrs.get("card") else "gnomonic"
+    _, _, X, Y = fit.reference_positions(d.source, d.frame, d.eta, d.zeta, d.eta_ref, d.observed,
+                                         tree["constant_data"].sizes["source"], coords)
     return X, Y
 
 

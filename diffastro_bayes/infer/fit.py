@@ -203,6 +203,36 @@ def _distinct_per(group, src, mask, n_groups: int) -> np.ndarray:
 # --- initialisation -----------------------------------------------------------------------
 
 
+def reference_positions(src, frame, eta, zeta, eta_ref, observed, n_src: int, plate_coordinates: str = "gnomonic"):
+    """Each observation's plate coordinates ``(x, y)`` and each star's reference position
+    ``(X, Y)`` [rad]: the position of its observation in frame 0, or the mean over its
+    observations where it has none there, per direction over the measured values only
+    (``observed`` (obs, 2); a 1-D window's AC and a Sky Mapper row's AL are replaced by the
+    star's mean measured value before projecting).  The start of the MAP
+    (:func:`initial_guess`) and the reference of ``diffastro summary``."""
+    src, frame, observed = np.asarray(src), np.asarray(frame), np.asarray(observed, bool)
+
+    def filled(v, j):  # measured values, the star's mean measured value elsewhere
+        v = np.asarray(v)
+        mean = np.bincount(src, np.where(observed[:, j], v, 0.0), minlength=n_src) \
+            / np.maximum(np.bincount(src, observed[:, j], minlength=n_src), 1)
+        return np.where(observed[:, j], v, mean[src])
+
+    eta, zeta = filled(eta, 0), filled(zeta, 1)
+    if plate_coordinates == "field_angles":
+        x, y = eta - np.asarray(eta_ref), zeta
+    else:
+        x, y = (np.asarray(a) for a in to_tangent(eta, zeta, eta_ref))
+    ref = []
+    for j, v in enumerate((x, y)):
+        m = observed[:, j]
+        mean = np.bincount(src[m], v[m], minlength=n_src) / np.maximum(np.bincount(src[m], minlength=n_src), 1)
+        in0 = (frame == 0) & m
+        mean[src[in0]] = v[in0]
+        ref.append(mean)
+    return x, y, ref[0], ref[1]
+
+
 def initial_guess(lay: Layout, data: PlateData):
     """Data-only starting point: reference positions from the reference frame (or each
     star's mean), per-frame affine plates fitted to them, zero pm and calibration.
@@ -216,26 +246,10 @@ def initial_guess(lay: Layout, data: PlateData):
     src, frame = np.asarray(data.source), np.asarray(data.frame)
     observed = np.asarray(data.observed, bool)
     S = lay.n_src
-
-    def filled(v, j):  # measured values, the star's mean measured value elsewhere
-        v = np.asarray(v)
-        mean = np.bincount(src, np.where(observed[:, j], v, 0.0), minlength=S) \
-            / np.maximum(np.bincount(src, observed[:, j], minlength=S), 1)
-        return np.where(observed[:, j], v, mean[src])
-
-    eta, zeta = filled(data.eta, 0), filled(data.zeta, 1)
-    if lay.plate_coordinates == "field_angles":
-        x, y = eta - np.asarray(data.eta_ref), zeta
-    else:
-        x, y = (np.asarray(a) for a in to_tangent(eta, zeta, data.eta_ref))
+    x, y, X, Y = reference_positions(src, frame, data.eta, data.zeta, data.eta_ref, observed, S,
+                                     lay.plate_coordinates)
     theta_s = np.zeros((S, lay.ns))
-    for j, v in enumerate((x, y)):
-        m = observed[:, j]
-        mean = np.bincount(src[m], v[m], minlength=S) / np.maximum(np.bincount(src[m], minlength=S), 1)
-        in0 = (frame == 0) & m
-        mean[src[in0]] = v[in0]
-        theta_s[:, j] = mean
-    X, Y = theta_s[:, 0], theta_s[:, 1]
+    theta_s[:, 0], theta_s[:, 1] = X, Y
     plates = np.tile(np.array([1.0, 0, 0, 0, 1, 0]), (lay.n_frame, 1))
     if lay.n_plate_coef > 6:
         plates = np.pad(plates, ((0, 0), (0, lay.n_plate_coef - 6)))

@@ -50,6 +50,8 @@ posterior proper (prior-only regularisation; slow to sample, for comparison).
 
 from __future__ import annotations
 
+import logging
+
 import jax.numpy as jnp
 import numpy as np
 import scipy.linalg as sla
@@ -58,6 +60,8 @@ from diffastro_bayes.errors import UnderdeterminedError
 from diffastro_bayes.plate import Layout
 from diffastro_bayes.solver.normal_equations import Constraints, Reduced, reduce_stars
 from diffastro_bayes.solver.order import STARS, split_rows
+
+logger = logging.getLogger(__name__)
 
 POS_UNIT = np.radians(0.1)  # positions in the pm constraints are in units of 0.1 deg
 
@@ -176,6 +180,13 @@ def _effective_rows(red, Cs, Cg):
     return X / np.where(nx > 0, nx, 1.0)[None]
 
 
+RITZ_WINDOW = 0.5
+"""The Rayleigh-Ritz step of :func:`null_space` runs on the eigenvectors ``a`` of
+``P = X^T M^-1 X`` with eigenvalue ``p > RITZ_WINDOW``: a null vector ``n`` of ``Sc`` has
+``P X^T n = X^T n`` (``p = 1``); a direction ``a`` with ``p <= 1/2`` has a Rayleigh quotient
+of at least ``(1 - p) lambda_min(M) >= lambda_min(M) / 2``, far above the null space."""
+
+
 def null_space(nm, Cs, Cg, threshold: float = NULL_THRESHOLD, lazy: bool = False):
     """Near-null directions of the unconstrained problem, in Jacobi-scaled coordinates,
     found in the subspace the candidate constraints ``Cs`` (K, src, ns), ``Cg`` (K, G) fix.
@@ -188,9 +199,15 @@ def null_space(nm, Cs, Cg, threshold: float = NULL_THRESHOLD, lazy: bool = False
     restricted to those solutions (:func:`_effective_rows`), ``M = Sc + X X^T`` is
     positive definite iff the candidates fix every null direction, and then every null
     vector ``n`` lies in ``range(M^-1 X)`` (``M n = X X^T n``).  So one Cholesky
-    factorisation of ``M`` (and LAPACK's condition estimate, the definiteness check),
-    ``K`` solves and a Rayleigh-Ritz step on that ``K``-dimensional subspace give the
-    null vectors and their eigenvalues.  If ``M`` is not positive definite (a null direction no candidate
+    factorisation ``M = L L^T`` (and LAPACK's condition estimate, the definiteness check),
+    one triangular solve ``Z = L^-1 X`` with the ``K`` candidates, the eigenvectors ``a`` of
+    the small ``P = Z^T Z = X^T M^-1 X`` (a null vector has ``X^T n`` as an eigenvector
+    with eigenvalue 1), and a Rayleigh-Ritz step on the subspace ``M^-1 X a`` of the
+    eigenvectors with ``p`` > :data:`RITZ_WINDOW` give the null vectors and their
+    eigenvalues.  The Ritz matrix needs no product with ``Sc``: ``Sc M^-1 X = X (I - P)``,
+    so in that basis it is ``diag(p (1 - p))`` against the Gram matrix of ``M^-1 X a``
+    (exact for a backward-stable factor: the Ritz values of ``Sc`` perturbed by
+    ~1e-16 ``|M|``).  If ``M`` is not positive definite (a null direction no candidate
     fixes: the fit will stop with :class:`UnderdeterminedError`) the dense
     eigen-decomposition (:func:`null_space_dense`) counts the null directions.
     ``nm``: the normal equations or their :func:`solver.reduce_stars` reduction.
@@ -212,34 +229,42 @@ def null_space(nm, Cs, Cg, threshold: float = NULL_THRESHOLD, lazy: bool = False
     except (sla.LinAlgError, ValueError):
         rcond = 0.0
     if not rcond > SINGULAR_RCOND:
+        logger.info("gauge: the candidate constraints leave a null direction free (rcond %.1e of Sc + X X^T): "
+                    "dense eigen-decomposition of the %d x %d Schur complement", rcond, G, G)
         out = null_space_dense(red, threshold)
         return ((lambda: out[0]), *out[1:]) if lazy else out
-    Y = sla.cho_solve(cho, X)
-    # an orthonormal basis of range(M^-1 X), dependent candidates dropped: a blocked QR and
-    # the SVD of its small triangle (singular values above 1e-8 of the largest); LAPACK's
-    # pivoted QR (BLAS-2) took 2/3 of the analysis at 7 days
-    Qf, Rf = sla.qr(Y / np.maximum(np.linalg.norm(Y, axis=0), 1e-300)[None], mode="economic")
-    Ur, sv, _ = np.linalg.svd(Rf)
-    Q = Qf @ Ur[:, sv > 1e-8 * sv[0]] if sv.size and sv[0] > 0 else np.zeros((G, 0))
-    theta, V = np.linalg.eigh(Q.T @ Sc @ Q)  # Rayleigh-Ritz
+    del M
+    Z = sla.solve_triangular(cho[0], X, lower=True, check_finite=False)  # L^-1 X
+    p, A = np.linalg.eigh(Z.T @ Z)  # P = X^T M^-1 X: eigenvalues in [0, 1]
+    w = p > RITZ_WINDOW
+    Yw = sla.solve_triangular(cho[0], Z @ A[:, w], lower=True, trans="T", check_finite=False)  # M^-1 X a
+    Gram = Yw.T @ Yw
+    d = np.sqrt(np.maximum(np.diagonal(Gram), 1e-300))
+    # generalised Ritz problem diag(p (1 - p)) c = theta Gram c, Jacobi-scaled; dependent
+    # directions (Gram eigenvalues below 1e-16 of the largest) dropped
+    gv, gU = np.linalg.eigh(Gram / d[:, None] / d[None, :])
+    keep = gv > 1e-16 * gv[-1] if gv.size else gv > 0
+    T = gU[:, keep] / np.sqrt(gv[keep])[None] / d[:, None]  # Gram-orthonormal combinations
+    Bw = np.maximum(p[w] * (1.0 - p[w]), 0.0)
+    theta, V = np.linalg.eigh(T.T @ (Bw[:, None] * T))
     rel = np.maximum(theta, 0.0) / ev_max
     k = int(np.sum(rel < threshold))
-    Ng = (Q @ V[:, :k]).T
+    Ng = (Yw @ (T @ V[:, :k])).T  # unit vectors (Gram-orthonormal combinations)
 
     def spectrum():  # the Ritz values and the first eigenvalue above the null space
-        return np.sort(np.append(rel, _first_seen(cho, X, Y, Ng, ev_max) / ev_max))
+        return np.sort(np.append(rel, _first_seen(cho, X, Z, Ng, ev_max) / ev_max))
 
     return (spectrum if lazy else spectrum()), _star_part(red, Ng), Ng, np.asarray(red.ds), np.asarray(red.dg)
 
 
-def _first_seen(cho, X, Y, Ng, ev_max):
+def _first_seen(cho, X, Z, Ng, ev_max):
     """The smallest eigenvalue of ``Sc`` above its null space: Lanczos on the inverse of
     ``A = Sc + ev_max Ng^T Ng`` (the null directions moved to the top), applied through
     the Cholesky factor of ``M = Sc + X X^T`` and the Woodbury identity
-    (``A = M + U C U^T`` with ``U = [X, Ng^T]``, ``C = diag(-1, ev_max)``)."""
+    (``A = M + U C U^T`` with ``U = [X, Ng^T]``, ``C = diag(-1, ev_max)``; ``Z = L^-1 X``)."""
     G, K = X.shape
     Uw = np.concatenate([X, Ng.T], axis=1)
-    MU = np.concatenate([Y, sla.cho_solve(cho, Ng.T)], axis=1)
+    MU = np.concatenate([sla.solve_triangular(cho[0], Z, lower=True, trans="T"), sla.cho_solve(cho, Ng.T)], axis=1)
     inner = sla.lu_factor(np.diag(np.concatenate([-np.ones(K), np.full(Ng.shape[0], 1.0 / ev_max)])) + Uw.T @ MU)
 
     def apply(v):

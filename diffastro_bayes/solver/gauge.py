@@ -183,8 +183,10 @@ def _effective_rows(red, Cs, Cg):
 RITZ_WINDOW = 0.5
 """The Rayleigh-Ritz step of :func:`null_space` runs on the eigenvectors ``a`` of
 ``P = X^T M^-1 X`` with eigenvalue ``p > RITZ_WINDOW``: a null vector ``n`` of ``Sc`` has
-``P X^T n = X^T n`` (``p = 1``); a direction ``a`` with ``p <= 1/2`` has a Rayleigh quotient
-of at least ``(1 - p) lambda_min(M) >= lambda_min(M) / 2``, far above the null space."""
+``P X^T n = X^T n`` (``p = 1``); a direction in the span of the eigenvectors with
+``p <= 1/2`` has a Rayleigh quotient of at least ``lambda_min(M) / 2`` (``||M^-1 X a||^2 <=
+|Z a|^2 / lambda_min(M)``).  That the window loses nothing is tested against the dense
+decomposition (``tests/test_gauge.py``, ``tests/test_tdcal.py``)."""
 
 
 def null_space(nm, Cs, Cg, threshold: float = NULL_THRESHOLD, lazy: bool = False):
@@ -238,18 +240,15 @@ def null_space(nm, Cs, Cg, threshold: float = NULL_THRESHOLD, lazy: bool = False
     p, A = np.linalg.eigh(Z.T @ Z)  # P = X^T M^-1 X: eigenvalues in [0, 1]
     w = p > RITZ_WINDOW
     Yw = sla.solve_triangular(cho[0], Z @ A[:, w], lower=True, trans="T", check_finite=False)  # M^-1 X a
+    # the generalised Ritz problem diag(p (1 - p)) c = theta Gram c (Jacobi-scaled; the Gram
+    # matrix is positive definite: |Z a| = p^1/2 > 0.7 and L^-T is regular), one LAPACK call
     Gram = Yw.T @ Yw
     d = np.sqrt(np.maximum(np.diagonal(Gram), 1e-300))
-    # generalised Ritz problem diag(p (1 - p)) c = theta Gram c, Jacobi-scaled; dependent
-    # directions (Gram eigenvalues below 1e-16 of the largest) dropped
-    gv, gU = np.linalg.eigh(Gram / d[:, None] / d[None, :])
-    keep = gv > 1e-16 * gv[-1] if gv.size else gv > 0
-    T = gU[:, keep] / np.sqrt(gv[keep])[None] / d[:, None]  # Gram-orthonormal combinations
-    Bw = np.maximum(p[w] * (1.0 - p[w]), 0.0)
-    theta, V = np.linalg.eigh(T.T @ (Bw[:, None] * T))
+    Bw = np.maximum(p[w] * (1.0 - p[w]), 0.0) / d**2
+    theta, V = sla.eigh(np.diag(Bw), Gram / d[:, None] / d[None, :]) if d.size else (np.zeros(0), np.zeros((0, 0)))
     rel = np.maximum(theta, 0.0) / ev_max
     k = int(np.sum(rel < threshold))
-    Ng = (Yw @ (T @ V[:, :k])).T  # unit vectors (Gram-orthonormal combinations)
+    Ng = (Yw @ (V[:, :k] / d[:, None])).T  # Gram-orthonormal combinations: orthonormal rows
 
     def spectrum():  # the Ritz values and the first eigenvalue above the null space
         return np.sort(np.append(rel, _first_seen(cho, X, Z, Ng, ev_max) / ev_max))
@@ -300,7 +299,11 @@ def _lanczos_max(apply, n: int, steps: int = 30) -> float:
 
 def _star_part(red, Ng):
     """The star part ``s = -Dt^-1 Bt g = -Linv^T (Linv Bt) g`` of global directions (n, G)."""
-    return -np.einsum("sji,sjn->nsi", np.asarray(red.Linv), np.asarray(red.W) @ Ng.T)
+    W = np.asarray(red.W)
+    # one matrix product: numpy's batched (src x ns x G) @ (G x n) made ~ns-row BLAS calls, 48 s
+    # against 1 s at 7 days with daily calibration segments (G = 5647, n = 422) under load
+    WN = (W.reshape(-1, W.shape[2]) @ Ng.T).reshape(W.shape[0], W.shape[1], -1)
+    return -np.einsum("sji,sjn->nsi", np.asarray(red.Linv), WN)
 
 
 def null_space_dense(nm, threshold: float = NULL_THRESHOLD):

@@ -235,23 +235,3 @@ def test_frames_first_laplace_draws_reproduce_the_covariance(frames_map):
     cons = frames_map.constraints
     viol = np.einsum("ksi,si->k", np.asarray(cons.Cs), np.asarray(ts)) + np.asarray(cons.Cg) @ np.asarray(tg)
     assert np.max(np.abs(viol)) < 1e-6 * C.UAS2RAD
-
-
-def test_chunked_laplace_draws_equal_one_piece(tiny_map, monkeypatch):
-    """The Laplace draws with ``J^T W^1/2 xi`` summed over chunks of observations (a scan and
-    a shorter tail: the 28-day EPSL's memory, DRAW_CHUNK) equal the one-piece draws to
-    rounding: 1e-9 of each variable's draw sd (1e-7 uas for a 100 uas sd)."""
-    import jax
-
-    from diffastro_bayes.solver import normal_equations as ne
-
-    whole = fit.laplace_draws(tiny_map, 60, seed=3)
-    n_obs = int(tiny_map.data.frame.shape[0])
-    monkeypatch.setattr(ne, "DRAW_CHUNK", n_obs // 3 - 7)  # three full chunks and a tail
-    monkeypatch.setattr(solver, "perturbation_draws",  # traced again, with the small chunk
-                        jax.jit(ne.perturbation_draws.__wrapped__, static_argnames=("lay", "order")))
-    parts = fit.laplace_draws(tiny_map, 60, seed=3)
-    for name, ref in whole.items():
-        ref, ours = np.asarray(ref), np.asarray(parts[name])
-        scale = np.max(ref.std(axis=0))
-        np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-9 * scale, err_msg=name)

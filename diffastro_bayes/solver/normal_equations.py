@@ -613,38 +613,6 @@ def covariance(fac: Factor, n_global: int):
     return cov_s, cov_g
 
 
-DRAW_CHUNK = 65536
-"""Observations per chunk of the Laplace draws' ``J^T W^1/2 xi`` (:func:`perturbation_draws`):
-its per-observation products (obs x 12 x draws) are formed one chunk at a time (an exact
-sum, in another order): ~0.3 GB for a chunk of 50 draws whatever the baseline (28 days,
-557k observations: 2.7 GB at once).  One-day cards (N ~ 1000: 65k) are one chunk, so
-their draws are unchanged bit for bit."""
-
-
-def _chunked_gradient(lay: Layout, Js, Jg, v, sw, idx: Index):
-    """``J^T (sw v)`` (:func:`_gradient`, ``sw`` (obs, 2) weights of ``v`` (obs, 2, m)) summed
-    over chunks of :data:`DRAW_CHUNK` observations (a scan, then the shorter tail)."""
-    O, chunk = v.shape[0], DRAW_CHUNK
-    if O <= chunk:
-        return _gradient(lay, Js, Jg, v * sw[..., None], idx)
-    n_full = O // chunk
-    args = (Js, Jg, v, sw, idx)
-
-    def part(a):
-        Js_, Jg_, v_, sw_, idx_ = a
-        return _gradient(lay, Js_, Jg_, v_ * sw_[..., None], idx_)
-
-    def body(acc, i):
-        piece = jax.tree_util.tree_map(lambda a: jax.lax.dynamic_slice_in_dim(a, i * chunk, chunk), args)
-        return jax.tree_util.tree_map(jnp.add, acc, part(piece)), None
-
-    first = part(jax.tree_util.tree_map(lambda a: a[:chunk], args))
-    acc, _ = jax.lax.scan(body, first, jnp.arange(1, n_full))
-    if O > n_full * chunk:
-        acc = jax.tree_util.tree_map(jnp.add, acc, part(jax.tree_util.tree_map(lambda a: a[n_full * chunk :], args)))
-    return acc
-
-
 @functools.partial(jax.jit, static_argnames=("lay", "order"))
 def perturbation_draws(z, lay, Js, Jg, idx, wf, prior_curv_s, prior_curv_g, fac, order=STARS, walk_prec=0.0):
     """Exact draws from the constrained Laplace approximation N(0, Sigma_c).
@@ -657,7 +625,7 @@ def perturbation_draws(z, lay, Js, Jg, idx, wf, prior_curv_s, prior_curv_g, fac,
     the caller (no random generator in this program: it lowers fast)."""
     z_obs, z_s, z_g, *z_walk = z
     n_draws = z_obs.shape[-1]
-    es, eg = _chunked_gradient(lay, Js, Jg, z_obs, jnp.sqrt(wf), idx)
+    es, eg = _gradient(lay, Js, Jg, z_obs * jnp.sqrt(wf)[..., None], idx)
     es = es + jnp.sqrt(prior_curv_s)[..., None] * z_s
     eg = eg + jnp.sqrt(prior_curv_g)[..., None] * z_g
     if lay.n_seg > 1:  # the walk prior's share of H

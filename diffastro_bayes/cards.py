@@ -264,6 +264,21 @@ def _coerce(ref, value, where):
     raise CardError(f"card key {where!r} has an unsupported type")  # pragma: no cover
 
 
+def _plain_iso_date(text) -> bool:
+    """``YYYY-MM-DD`` or ``YYYY-MM-DDTHH:MM:SS[.fff]``, a valid calendar date and time
+    (which astropy's ``isot`` format also reads); other forms go to astropy."""
+    import datetime
+    import re
+
+    if not isinstance(text, str) or not re.fullmatch(r"\d{4}-\d{2}-\d{2}(T\d{2}:\d{2}:\d{2}(\.\d{1,6})?)?", text):
+        return False
+    try:
+        datetime.datetime.fromisoformat(text)
+    except ValueError:
+        return False
+    return True
+
+
 def validate(card: dict) -> dict:
     """Range checks that the type checks cannot express; returns ``card``."""
 
@@ -293,9 +308,10 @@ def validate(card: dict) -> dict:
         # how many stars fit in memory is the memory guard's question (diffastro_bayes.memory, checked
         # by simulate() against this machine), not the card's
     try:
-        from astropy.time import Time
+        if not _plain_iso_date(scan["start"]):  # astropy.time only for other forms (its import takes ~0.5 s)
+            from astropy.time import Time
 
-        Time(scan["start"], scale="tcb")
+            Time(scan["start"], scale="tcb")
     except (ValueError, TypeError):
         raise CardError(f"scan.start = {scan['start']!r} is not a date (ISO 8601, e.g. '2014-07-25T10:31:26')") from None
     need(scan["n_transits"] >= 1, "scan.n_transits must be at least 1")

@@ -113,10 +113,10 @@ def build_parser(command: str | None = "*") -> argparse.ArgumentParser:
                "defaults.")
     p.add_argument("--version", action="version", version=f"diffastro {_version()}")
     p.add_argument("--no-jax-cache", action="store_true",
-                   help="do not use JAX's persistent compilation cache (default: on, in "
-                        "$XDG_CACHE_HOME/diffastro_bayes/jax or ~/.cache/diffastro_bayes/jax, so that a repeated "
-                        "command skips most compilation; DIFFASTRO_JAX_CACHE=0 turns it off, "
-                        "DIFFASTRO_JAX_CACHE=FOLDER moves it)")
+                   help="do not use JAX's persistent compilation cache nor the compiled programs kept beside it "
+                        "(default: on, in $XDG_CACHE_HOME/diffastro_bayes/jax and jax-programs, or "
+                        "~/.cache/diffastro_bayes/..., so that a repeated command skips tracing and compiling; "
+                        "DIFFASTRO_JAX_CACHE=0 turns both off, DIFFASTRO_JAX_CACHE=FOLDER moves them)")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     modules = sorted({m for m, _ in COMMANDS.values()}) if command == "*" else (
         [COMMANDS[command][0]] if command in COMMANDS else [])
@@ -126,7 +126,8 @@ def build_parser(command: str | None = "*") -> argparse.ArgumentParser:
         sp.formatter_class = DefaultsFormatter
         add_common_options(sp)
         sp.add_argument("--no-jax-cache", action="store_true", default=argparse.SUPPRESS,
-                        help="do not use JAX's persistent compilation cache (see diffastro --help)")
+                        help="do not use JAX's persistent compilation cache nor its compiled programs (see "
+                             "diffastro --help)")
     for name, (_, help_) in COMMANDS.items():
         if name not in sub.choices:
             sub.add_parser(name, help=help_, add_help=False)
@@ -151,7 +152,10 @@ def main(argv=None) -> int:
     if threading.current_thread() is threading.main_thread():
         old_term = signal.signal(signal.SIGTERM, on_sigterm)
     try:
-        args.func(args)  # warnings keep Python's default filters (no forced "default" action)
+        from diffastro_bayes.io import programs
+
+        with programs.persistent():  # compiled programs kept across commands (off with the JAX cache)
+            args.func(args)  # warnings keep Python's default filters (no forced "default" action)
     except errors.USER_ERRORS as err:
         logger.error(f"diffastro {args.command}: error: {err}")
         return 2

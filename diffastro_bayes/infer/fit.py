@@ -8,7 +8,6 @@ simulator's truth (when present) projected onto the fit's gauge for comparison.
 
 from __future__ import annotations
 
-import functools
 import logging
 import warnings
 from dataclasses import dataclass
@@ -19,6 +18,7 @@ import numpy as np
 import xarray as xr
 
 from diffastro_bayes import __version__, cards, errors, memory, solver
+from diffastro_bayes.io import programs
 from diffastro_bayes.io.trees import (
     KIND_ATTR,
     PLATE_ATTRS,
@@ -86,7 +86,7 @@ class MapResult:
 # (a warm repeat still traces and lowers every program to find its cache entry)
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@programs.jit(static_argnums=0)
 def _sd(lay: Layout, cov_s, var_g) -> dict:
     sd_s = jnp.sqrt(jnp.maximum(jnp.diagonal(cov_s, axis1=1, axis2=2), 0.0))
     p = unpack(lay, sd_s, jnp.sqrt(jnp.maximum(var_g, 0.0)))
@@ -96,14 +96,14 @@ def _sd(lay: Layout, cov_s, var_g) -> dict:
     return p
 
 
-_unpack = jax.jit(unpack, static_argnums=0)
-_unpack_draws = jax.jit(lambda lay, xs, xg: jax.vmap(lambda a, b: unpack(lay, a, b))(xs, xg), static_argnums=0)
-_pack = jax.jit(pack, static_argnums=0)
-_predict = jax.jit(predict, static_argnames="coords")
-_residuals = jax.jit(residuals, static_argnames="coords")
+_unpack = programs.jit(unpack, static_argnums=0)
+_unpack_draws = programs.jit(lambda lay, xs, xg: jax.vmap(lambda a, b: unpack(lay, a, b))(xs, xg), static_argnums=0)
+_pack = programs.jit(pack, static_argnums=0)
+_predict = programs.jit(predict, static_argnames="coords")
+_residuals = programs.jit(residuals, static_argnames="coords")
 
 
-@jax.jit
+@programs.jit
 def _fisher_curvatures(theta_s, theta_g, prior):
     return (solver.prior_terms(theta_s, prior.kind_s, prior.loc_s, prior.scale_s, prior.df_s)[2],
             solver.prior_terms(theta_g, prior.kind_g, prior.loc_g, prior.scale_g, prior.df_g)[2])

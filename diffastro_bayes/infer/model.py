@@ -23,7 +23,6 @@ The helpers :func:`pointwise_log_likelihood` and :func:`log_prior_blocks` give t
 
 from __future__ import annotations
 
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -35,6 +34,7 @@ from numpyro.distributions import constraints
 from numpyro.infer.util import log_density
 
 from diffastro_bayes import cards, solver
+from diffastro_bayes.io import programs
 from diffastro_bayes.io.trees import LOG_DENSITY_UNITS
 from diffastro_bayes.memory import LOGLIK_BYTES, auto_thin, loglik_bytes  # noqa: F401  (sizes live with the memory guard)
 from diffastro_bayes.plate import (
@@ -219,12 +219,12 @@ def log_prior_blocks(p: dict, lay: Layout, prior: solver.PriorVec) -> dict:
     return out
 
 
-@functools.partial(jax.jit, static_argnames=("lay",))
+@programs.jit(static_argnames=("lay",))
 def _log_prior_draws(p, lay, prior):
     return jax.vmap(lambda q: log_prior_blocks(q, lay, prior))(p)
 
 
-@functools.partial(jax.jit, static_argnames=("t_df", "coords"))
+@programs.jit(static_argnames=("t_df", "coords"))
 def _log_lik_draws(p, data, t_df, coords="gnomonic"):
     return jax.lax.map(lambda q: jnp.stack(pointwise_log_likelihood(q, data, t_df, coords)), p, batch_size=25)
 

@@ -179,7 +179,7 @@ def _fsync_dir(path: Path) -> None:
 
 
 @contextlib.contextmanager
-def atomic_output(path: str | os.PathLike, mode: int | None = None):
+def atomic_output(path: str | os.PathLike, mode: int | None = None, durable: bool = True):
     """Yield a temporary path next to ``path``; on a clean exit it replaces ``path``.
 
     On any error or interrupt the temporary file is removed and ``path`` is left as it
@@ -188,7 +188,8 @@ def atomic_output(path: str | os.PathLike, mode: int | None = None):
     :class:`~diffastro_bayes.errors.Interrupted`, also where the writer (a library)
     swallowed the ``KeyboardInterrupt`` or turned it into another exception.  Signals
     are handled from before the temporary file exists until it is gone or renamed.
-    ``mode`` defaults to 0o666 less the umask (what ``open`` would give)."""
+    ``mode`` defaults to 0o666 less the umask (what ``open`` would give).  ``durable=False``
+    skips the directory fsync (for cache entries, where a file lost in a crash is a miss)."""
     path = check_output_path(path)
     if mode is None:
         umask = os.umask(0)
@@ -219,7 +220,8 @@ def atomic_output(path: str | os.PathLike, mode: int | None = None):
                 raise OutputError(f"cannot write {path}: {one_line(err)} (nothing written; any existing "
                                   "file is unchanged)") from None
             raise
-        _fsync_dir(path.parent)
+        if durable:
+            _fsync_dir(path.parent)
     sigs.check()  # a signal during the rename: the file is complete, the command still stops
 
 
@@ -238,23 +240,23 @@ def serialise(make):
     return out
 
 
-def write_bytes(path: str | os.PathLike, data) -> Path:
+def write_bytes(path: str | os.PathLike, data, durable: bool = True) -> Path:
     """Write bytes (or a memoryview, or a function returning them: see :func:`serialise`)
-    atomically, with plain ``os.write`` calls."""
+    atomically, with plain ``os.write`` calls; ``durable=False``: no fsync (a cache entry)."""
     path = check_output_path(path)
     owned = callable(data)
     if owned:
         data = serialise(data)
     try:
-        with atomic_output(path) as tmp:
-            _write_all(tmp, data)
+        with atomic_output(path, durable=durable) as tmp:
+            _write_all(tmp, data, durable)
     finally:
         if owned and isinstance(data, memoryview):
             data.release()  # xarray returns a view of its BytesIO: release it before the BytesIO goes
     return path
 
 
-def _write_all(tmp: Path, data) -> None:
+def _write_all(tmp: Path, data, durable: bool = True) -> None:
     """``data`` into ``tmp`` by plain ``os.write`` calls.  Every memoryview is released on
     the way out, also on an error: a view still held by a traceback when the interpreter
     exits can outlive the BytesIO it exports (a crash, rc 139, after the error line)."""
@@ -265,7 +267,8 @@ def _write_all(tmp: Path, data) -> None:
             while off < len(view):
                 with view[off: off + (1 << 24)] as chunk:
                     off += os.write(fd, chunk)
-        os.fsync(fd)
+        if durable:
+            os.fsync(fd)
     finally:
         os.close(fd)
 

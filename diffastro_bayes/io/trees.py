@@ -17,7 +17,9 @@ metadata checksums (``libver="latest"``) would turn that into an error, but
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -73,8 +75,34 @@ def write_tree(tree: xr.DataTree, path: str | os.PathLike) -> Path:
     # an OSError from Python, not a failure inside HDF5; SIGINT/SIGTERM during the
     # serialisation are deferred until h5py returns (io.atomic.serialise)
     check_output_path(path)
-    return write_bytes(path, lambda: tree.to_netcdf(None, engine="h5netcdf", invalid_netcdf=False,
-                                                    encoding=compression(tree)))
+    with _no_dask_lookup():
+        return write_bytes(path, lambda: tree.to_netcdf(None, engine="h5netcdf", invalid_netcdf=False,
+                                                        encoding=compression(tree)))
+
+
+@contextlib.contextmanager
+def _no_dask_lookup():
+    """While dask is not imported, tell xarray's writer that no dask scheduler is active
+    without asking dask: ``to_netcdf`` imports dask and dask.distributed to find the
+    scheduler (~1 s of a command that never uses them; the sweep's Dask option imports
+    dask itself, and then xarray asks it as usual).  No array can be a dask array then."""
+    if "dask" in sys.modules:
+        yield
+        return
+    from xarray.backends import locks, writers
+
+    saved = [(m, m.get_dask_scheduler) for m in (locks, writers) if hasattr(m, "get_dask_scheduler")]
+    for m, _ in saved:
+        m.get_dask_scheduler = _no_scheduler
+    try:
+        yield
+    finally:
+        for m, f in saved:
+            m.get_dask_scheduler = f
+
+
+def _no_scheduler(get=None, collection=None):
+    return None
 
 
 def read_tree(path: str | os.PathLike, kinds=None, command: str | None = None) -> xr.DataTree:

@@ -24,7 +24,6 @@ reweighted least squares; their Laplace covariance uses the Fisher information.
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import jax
@@ -33,6 +32,7 @@ import jax.scipy.linalg as jsl
 import numpy as np
 
 from diffastro_bayes.cards import ac_cal_by_prior
+from diffastro_bayes.io import programs
 from diffastro_bayes.physics import constants as C
 from diffastro_bayes.plate import Layout, PlateData, predict_local, star_position
 from diffastro_bayes.solver.order import (
@@ -221,7 +221,7 @@ def _residual_local(lay: Layout, zs, zg, dt, dpe, dpz, leg, eta_ref, spin, eta, 
     return jnp.stack([(pe - eta) / se, (pz - zeta) / sz])
 
 
-@functools.partial(jax.jit, static_argnames=("lay",))
+@programs.jit(static_argnames=("lay",))
 def linearize(lay: Layout, theta_s, theta_g, data: PlateData, idx: Index):
     """Whitened residuals r (obs, 2) and local Jacobians Js (obs, 2, ns), Jg (obs, 2, nl)."""
     zs, zg = _local_vectors(lay, theta_s, theta_g, idx)
@@ -251,7 +251,7 @@ def obs_weights(r, likelihood_t_df):
     return (nu + 1.0) / (nu + r * r), jnp.full_like(r, (nu + 1.0) / (nu + 3.0))
 
 
-@functools.partial(jax.jit, static_argnames=("lay", "likelihood_t_df"))
+@programs.jit(static_argnames=("lay", "likelihood_t_df"))
 def objective(lay, theta_s, theta_g, data, idx, prior: PriorVec, likelihood_t_df=None):
     """Negative log posterior (up to a constant) at (theta_s, theta_g)."""
     r, _, _ = linearize(lay, theta_s, theta_g, data, idx)
@@ -391,7 +391,7 @@ def assemble(lay: Layout, r, Js, Jg, idx: Index, w, order: str = STARS) -> Norma
     return Normal(D, jnp.concatenate([BP, BC], axis=2), Gg, gs, gg)
 
 
-@functools.partial(jax.jit, static_argnames=("fisher", "lay", "order"))
+@programs.jit(static_argnames=("fisher", "lay", "order"))
 def add_prior(nm: Normal, theta_s, theta_g, prior: PriorVec, fisher: bool, lay: Layout | None = None,
               order: str = STARS) -> Normal:
     """The prior's gradient and curvature added to normal equations laid out for ``order``
@@ -437,7 +437,7 @@ class Reduced(NamedTuple):
     Sc: jax.Array  # (G, G) scaled Schur complement of the globals
 
 
-@jax.jit
+@programs.jit
 def reduce_stars(nm: Normal) -> Reduced:
     """Jacobi-scale and eliminate the star blocks: ``Sc = Gt - Bt^T Dt^-1 Bt``."""
     S, ns = nm.D.shape[:2]
@@ -466,7 +466,7 @@ def factorize(nm: Normal, cons: Constraints) -> Factor:
     return factorize_reduced(reduce_stars(nm), cons)
 
 
-@jax.jit
+@programs.jit
 def factorize_reduced(red: Reduced, cons: Constraints) -> Factor:
     """:func:`factorize` from the eliminated star blocks (:func:`reduce_stars`)."""
     S, ns, G = red.W.shape
@@ -488,7 +488,7 @@ def _chol_solve(Lc, b):
     return jax.scipy.linalg.solve_triangular(jnp.swapaxes(Lc, -1, -2), y, lower=False)
 
 
-@jax.jit
+@programs.jit
 def kkt_solve(fac: Factor, rs, rg, rc):
     """Solve [[D, B, Cs^T], [B^T, G, Cg^T], [Cs, Cg, 0]] x = [rs, rg, rc] (unscaled units).
 
@@ -527,7 +527,7 @@ def gn_step_factor(lay: Layout, theta_s, theta_g, data, idx, prior, cons, t_df=N
     return (*step_with(lay, theta_s, theta_g, data, idx, cons, fac, norm, Js, Jg, nm.gs, nm.gg, order), fac, norm)
 
 
-@jax.jit
+@programs.jit
 def newton_step(fac: Factor, norm, cons: Constraints, theta_s, theta_g, gs, gg):
     """The constrained step ``-H^-1 g`` with ``H`` factorised in ``fac``: it also moves
     the point onto the constraint surface."""
@@ -545,7 +545,7 @@ def _prediction_change(lay, Js, Jg, idx, ds, dg, data):
     return jnp.max(jnp.abs(dpred))
 
 
-@functools.partial(jax.jit, static_argnames=("lay", "order"))
+@programs.jit(static_argnames=("lay", "order"))
 def step_with(lay: Layout, theta_s, theta_g, data, idx, cons, fac: Factor, norm, Js, Jg, gs, gg, order=STARS):
     """The step ``-H^-1 g`` (``H`` in ``fac``, gradient ``gs, gg`` with the priors, both in
     the layout of ``order``) from a point linearised as ``Js, Jg``; returns the new state
@@ -567,7 +567,7 @@ def chord_step(lay: Layout, theta_s, theta_g, data, idx, prior, cons, fac: Facto
     return step_with(lay, theta_s, theta_g, data, idx, cons, fac, norm, Js, Jg, gs, gg, order)
 
 
-@functools.partial(jax.jit, static_argnames=("lay", "order"))
+@programs.jit(static_argnames=("lay", "order"))
 def _posterior_gradient(lay: Layout, r, Js, Jg, idx, theta_s, theta_g, prior, order=STARS):
     """Gradient of the negative log posterior (Gaussian likelihood) in the layout of ``order``."""
     gs, gg = _gradient(lay, Js, Jg, r, idx)
@@ -577,7 +577,7 @@ def _posterior_gradient(lay: Layout, r, Js, Jg, idx, theta_s, theta_g, prior, or
     return split(lay, order, gs, gg)
 
 
-assemble_jit = jax.jit(assemble, static_argnums=0, static_argnames=("order",))
+assemble_jit = programs.jit(assemble, static_argnums=0, static_argnames=("order",))
 """The (unweighted: pass ``w = 1``) likelihood normal equations from a linearisation."""
 
 
@@ -602,7 +602,7 @@ def covariance_blocks(fac: Factor):
     return Dinv, V, VR, Rinv
 
 
-@functools.partial(jax.jit, static_argnames=("n_global",))
+@programs.jit(static_argnames=("n_global",))
 def covariance(fac: Factor, n_global: int):
     """Laplace covariance: star blocks (src, ns, ns) and the global block (G, G).
 
@@ -613,7 +613,7 @@ def covariance(fac: Factor, n_global: int):
     return cov_s, cov_g
 
 
-@functools.partial(jax.jit, static_argnames=("lay", "order"))
+@programs.jit(static_argnames=("lay", "order"))
 def perturbation_draws(z, lay, Js, Jg, idx, wf, prior_curv_s, prior_curv_g, fac, order=STARS, walk_prec=0.0):
     """Exact draws from the constrained Laplace approximation N(0, Sigma_c).
 
@@ -635,7 +635,7 @@ def perturbation_draws(z, lay, Js, Jg, idx, wf, prior_curv_s, prior_curv_g, fac,
     return join(lay, order, *kkt_solve(fac, es, eg, jnp.zeros((K, n_draws))))
 
 
-@functools.partial(jax.jit, static_argnames=("lay", "order"))
+@programs.jit(static_argnames=("lay", "order"))
 def marginals(fac: Factor, lay: Layout, order: str = STARS):
     """The Laplace covariance's star blocks (src, ns, ns) and the marginal variance of
     every global (G,), from a factorisation in the layout of ``order``.  For ``"frames"``

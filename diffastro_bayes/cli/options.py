@@ -71,3 +71,18 @@ def card_inputs(card_arg, card: dict | None = None) -> list[Path]:
 def add_set_option(parser, help: str = "override a card entry (repeatable)") -> None:
     """``--set KEY=VALUE`` (repeatable), parsed by ``cards.override`` / ``cards.load_card``."""
     parser.add_argument("--set", action="append", metavar="KEY=VALUE", help=help)
+
+
+FIT_HELP = "fit file from 'diffastro solve' or 'diffastro run'"
+
+
+def command_parser(sub, name: str, description: str, epilog: str | None = None, fit: str | None = None):
+    """The sub-parser of command ``name``, with its one-line help from
+    :data:`diffastro_bayes.cli.main.COMMANDS` and its ``description``; ``fit="required"``
+    or ``"optional"`` adds the positional fit file (``fit``)."""
+    from diffastro_bayes.cli.main import COMMANDS
+
+    s = sub.add_parser(name, help=COMMANDS[name][1], description=description, epilog=epilog)
+    if fit is not None:
+        s.add_argument("fit", nargs="?" if fit == "optional" else None, default=None, help=FIT_HELP)
+    return s

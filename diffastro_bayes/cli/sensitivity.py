@@ -5,7 +5,6 @@ from __future__ import annotations
 import logging
 
 from diffastro_bayes.cli import options
-from diffastro_bayes.cli.main import COMMANDS
 
 logger = logging.getLogger(__name__)
 
@@ -98,12 +97,11 @@ def cmd_sensitivity(args):
 def add_cli(sub):
     from diffastro_bayes.analysis.sensitivity import N_NOISE, THRESHOLD
 
-    s = sub.add_parser("sensitivity", help=COMMANDS["sensitivity"][1],
-                       description="Power-scaling sensitivity (arviz_stats.psense) of every parameter block of a fit "
-                                   "file: prior-sensitive, likelihood-dominated or in conflict. With --sweep, refit "
-                                   "the file's observations over prior scales and tabulate the shift of the "
-                                   "reference positions and the stability table.")
-    s.add_argument("fit", nargs="?", default=None, help="fit file from 'diffastro solve' or 'diffastro run'")
+    s = options.command_parser(sub, "sensitivity", fit="optional", description=
+                               "Power-scaling sensitivity (arviz_stats.psense) of every parameter block of a fit "
+                               "file: prior-sensitive, likelihood-dominated or in conflict. With --sweep, refit "
+                               "the file's observations over prior scales and tabulate the shift of the "
+                               "reference positions and the stability table.")
     s.add_argument("--threshold", type=float, default=THRESHOLD, help=f"sensitivity threshold (default {THRESHOLD})")
     s.add_argument("--noise-shuffles", type=options.int_at_least(2), default=N_NOISE,
                    help=f"shuffles of the log groups that measure psense's noise floor (default {N_NOISE}, >= 2)")

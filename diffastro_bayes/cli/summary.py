@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 
-from diffastro_bayes.cli.main import COMMANDS
+from diffastro_bayes.cli import options
 
 logger = logging.getLogger(__name__)
 
@@ -34,12 +34,11 @@ def cmd_summary(args):
 
 
 def add_cli(sub):
-    s = sub.add_parser("summary", help=COMMANDS["summary"][1],
-                       description="Posterior mean and sd of every parameter block of a fit file in µas, mas/yr and "
-                                   "mas (star positions relative to their reference positions), or per star with "
-                                   "--sources; --export writes RA, Dec, pmra, pmdec and their uncertainties at the "
-                                   "catalogue epoch as an astropy table (ECSV or FITS, by the file's suffix).")
-    s.add_argument("fit", help="fit file from 'diffastro solve' or 'diffastro run'")
+    s = options.command_parser(sub, "summary", fit="required", description=
+                               "Posterior mean and sd of every parameter block of a fit file in µas, mas/yr and "
+                               "mas (star positions relative to their reference positions), or per star with "
+                               "--sources; --export writes RA, Dec, pmra, pmdec and their uncertainties at the "
+                               "catalogue epoch as an astropy table (ECSV or FITS, by the file's suffix).")
     s.add_argument("--sources", action="store_true", help="one row per star (source_id, G) instead of per block")
     s.add_argument("--csv", default=None, help="also write the printed table to this CSV file")
     s.add_argument("--export", default=None, metavar="TABLE.ecsv|TABLE.fits",

@@ -6,7 +6,6 @@ import logging
 import time
 
 from diffastro_bayes.cli import options
-from diffastro_bayes.cli.main import COMMANDS
 
 logger = logging.getLogger(__name__)
 
@@ -58,7 +57,7 @@ def cmd_sweep(args):
 
 
 def add_cli(subparsers):
-    s = subparsers.add_parser("sweep", help=COMMANDS["sweep"][1],
+    s = options.command_parser(subparsers, "sweep",
         description="Solve many noise realisations (--seeds) and/or prior settings (--prior) of one scenario "
                     "with one jitted, vmapped MAP + Laplace solve, in this process or on a Dask cluster "
                     "(--dask: a LocalCluster; --scheduler ADDRESS: a running one). The catalogue, calibration "

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 
-from diffastro_bayes.cli.main import COMMANDS
+from diffastro_bayes.cli import options
 
 logger = logging.getLogger(__name__)
 
@@ -36,11 +36,10 @@ def cmd_targets(args):
 
 
 def add_cli(sub):
-    s = sub.add_parser("targets", help=COMMANDS["targets"][1],
-                       description="Print each target star's reconstructed reference-epoch position and proper "
-                                   "motion with its posterior sd (the target's own noise plus the frame's "
-                                   "uncertainty), from the targets group of a fit file ('diffastro solve' of a "
-                                   "simulation with targets: card section [targets]).")
-    s.add_argument("fit", help="fit file from 'diffastro solve' or 'diffastro run'")
+    s = options.command_parser(sub, "targets", fit="required", description=
+                               "Print each target star's reconstructed reference-epoch position and proper "
+                               "motion with its posterior sd (the target's own noise plus the frame's "
+                               "uncertainty), from the targets group of a fit file ('diffastro solve' of a "
+                               "simulation with targets: card section [targets]).")
     s.add_argument("--csv", default=None, help="also write the table to this CSV file")
     s.set_defaults(func=cmd_targets)

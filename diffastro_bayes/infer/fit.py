@@ -582,13 +582,11 @@ def fit_tree(tree: xr.DataTree, res: MapResult, *, n_draws: int | None = None, s
                         "zeta": xr.Variable("obs", np.asarray(rz), {"units": "rad", "long_name": "observed - fitted"})},
                        coords={"obs": tree["observed_data"]["obs"].values})
     truth = None
-    if "truth" in tree.children:  # before importing NumPyro: that import changes JAX's tracing context,
-        # so every solver program would be traced again (a warm repeat spends seconds tracing)
+    if "truth" in tree.children:  # (a MAP fit imports no NumPyro: importing it changes JAX's tracing
+        # context, so that every solver program would be traced again)
         truth = params_dataset(truth_in_gauge(res, tree["truth"].to_dataset()), lay, coords,
                                attrs={"gauge": gauge_desc})
-    from diffastro_bayes.infer.model import (
-        log_groups,  # numpyro is imported by model.py only
-    )
+    from diffastro_bayes.infer.log_density import log_groups  # no NumPyro
 
     # log_prior and pointwise log_likelihood for every posterior draw (same chain, draw coordinates)
     log_lik, log_prior = log_groups({k: np.asarray(v)[None] for k, v in draws.items()}, lay, res.prior, res.data,

@@ -101,23 +101,33 @@ def pointwise_log_likelihood(p: dict, data: PlateData, t_df=None, coords: str = 
             jnp.where(data.observed[:, 1], obs_log_prob(pz, data.sigma_zeta, t_df, data.zeta), 0.0))
 
 
-def log_prior_blocks(p: dict, lay: Layout, prior: solver.PriorVec) -> dict:
+def log_prior_blocks(p: dict, lay: Layout, prior: solver.PriorVec, block_families=None) -> dict:
     """Log prior of every latent block (a scalar each), in the fit's names.
 
     ``p`` holds named parameters as from :func:`plate.unpack`; the plate blocks count
-    frames 1.. (frame 0 is fixed)."""
+    frames 1.. (frame 0 is fixed).  ``block_families``: ((block, families), ...) as from
+    :func:`prior_families`, for a traced ``prior`` (default: from ``prior``'s kinds; all
+    families where they are traced).  Either way each element gets its own family's term."""
+    fams = dict(block_families or ())
     out = {}
     for name, (kind, loc, scale, df) in block_prior_arrays(lay, prior).items():
         v = p[name][1:] if name in ("plate", "plate_quad") else p[name]
-        out[name] = jnp.sum(element_log_prob(kind, loc, scale, df, families(kind), v))
+        out[name] = jnp.sum(element_log_prob(kind, loc, scale, df, fams.get(name) or families(kind), v))
     if lay.n_seg > 1 and lay.calibration:
         out["cal_walk"] = walk_log_prior(lay, p["cal_al"], p["cal_ac"], prior.walk_prec)
     return out
 
 
-@programs.jit(static_argnames=("lay",))
-def _log_prior_draws(p, lay, prior):
-    return jax.vmap(lambda q: log_prior_blocks(q, lay, prior))(p)
+def prior_families(lay: Layout, prior: solver.PriorVec) -> tuple:
+    """((block, families present), ...) of a concrete ``prior``: a static argument, so
+    that a jitted log prior holds only those families' terms (with all four, the 200-draw
+    program of a MAP fit took ~5x longer to compile; the values are the same)."""
+    return tuple((name, families(kind)) for name, (kind, *_) in block_prior_arrays(lay, prior).items())
+
+
+@programs.jit(static_argnames=("lay", "block_families"))
+def _log_prior_draws(p, lay, prior, block_families=None):
+    return jax.vmap(lambda q: log_prior_blocks(q, lay, prior, block_families))(p)
 
 
 @programs.jit(static_argnames=("t_df", "coords"))
@@ -156,7 +166,7 @@ def log_groups(draws: dict, lay: Layout, prior: solver.PriorVec, data: PlateData
     if cd["chain"].shape != (C,) or cd["draw"].shape != (D,):
         raise ValueError(f"chain/draw coordinates {cd['chain'].shape}, {cd['draw'].shape} do not match draws ({C}, {D})")
     flat = {k: jnp.asarray(v).reshape((C * D,) + v.shape[2:]) for k, v in draws.items()}
-    lp = _log_prior_draws(flat, lay, prior)
+    lp = _log_prior_draws(flat, lay, prior, block_families=prior_families(lay, prior))
     units = {"units": LOG_DENSITY_UNITS}  # nats of densities in internal units
     log_prior = xr.Dataset({k: (("chain", "draw"), np.asarray(v).reshape(C, D), units) for k, v in lp.items()},
                            coords=cd,

@@ -93,6 +93,15 @@ def _version() -> str:
         return "unknown"
 
 
+class _LazyVersion(argparse._VersionAction):
+    """``--version``: the installed version, looked up only when asked for
+    (``importlib.metadata`` takes 0.1-0.5 s, which every command paid when building its parser)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        self.version = f"diffastro {_version()}"
+        super().__call__(parser, namespace, values, option_string)
+
+
 def _command_in(argv) -> str | None:
     for a in argv:
         if not a.startswith("-"):
@@ -111,7 +120,7 @@ def build_parser(command: str | None = "*") -> argparse.ArgumentParser:
                "Every command takes -v (more messages) and -q (no progress bars or notes; -qq: errors only); messages "
                "go to stderr, results to stdout. 'diffastro COMMAND --help' explains each command and shows its "
                "defaults.")
-    p.add_argument("--version", action="version", version=f"diffastro {_version()}")
+    p.add_argument("--version", action=_LazyVersion, help="show the version and exit")
     p.add_argument("--no-jax-cache", action="store_true",
                    help="do not use JAX's persistent compilation cache nor the compiled programs kept beside it "
                         "(default: on, in $XDG_CACHE_HOME/diffastro_bayes/jax and jax-programs, or "

@@ -12,6 +12,9 @@ import tempfile
 _JAX_CACHE = tempfile.mkdtemp(prefix="diffastro-test-jax-cache-")
 os.environ["DIFFASTRO_JAX_CACHE"] = _JAX_CACHE
 atexit.register(shutil.rmtree, _JAX_CACHE, True)
+# the CLI's store of traced programs (io/programs.py) stays off: commands trace as before
+# (tests/test_cache_programs.py turns it on where it is tested)
+os.environ.setdefault("DIFFASTRO_JAX_PROGRAMS", "0")
 
 import jax  # noqa: E402
 import pytest

@@ -118,7 +118,8 @@ def test_off_and_under_transformations_it_is_jax_jit(tmp_path, store):
     assert not list(store.glob("*"))
 
 
-def test_store_sits_beside_jax_cache():
+def test_store_sits_beside_jax_cache_and_the_cli_turns_it_on(monkeypatch, capsys):
+    monkeypatch.delenv(programs.PROGRAMS_ENV, raising=False)
     folder = jax.config.jax_compilation_cache_dir
     if not jax.config.jax_enable_compilation_cache or not folder:
         assert programs.programs_dir() is None
@@ -127,3 +128,17 @@ def test_store_sits_beside_jax_cache():
     with programs.persistent() as f:
         assert f == programs.programs_dir()
     assert programs._STATE["dir"] is None  # off again after the block
+    monkeypatch.setenv(programs.PROGRAMS_ENV, "0")
+    assert programs.programs_dir() is None
+    # a command runs with the store on (DIFFASTRO_JAX_PROGRAMS unset), and off after it
+    monkeypatch.delenv(programs.PROGRAMS_ENV)
+    import importlib
+
+    from diffastro_bayes.cli import summary
+
+    main = importlib.import_module("diffastro_bayes.cli.main")
+
+    seen = []
+    monkeypatch.setattr(summary, "cmd_summary", lambda args: seen.append(programs._STATE["dir"]))
+    assert main.main(["summary", "fit.nc"]) == 0
+    assert seen == [programs.programs_dir()] and programs._STATE["dir"] is None

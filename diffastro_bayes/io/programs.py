@@ -51,15 +51,22 @@ FORMAT = 1
 """Version of the entry files' layout (part of every key)."""
 SUFFIX = ".jexe"
 
+PROGRAMS_ENV = "DIFFASTRO_JAX_PROGRAMS"
+"""Environment variable: ``0`` (``false``, ``no``, ``off``) keeps the programs off while
+JAX's compilation cache stays on (the test suite sets it: its commands trace as before)."""
+
 _STATE = {"dir": None}  # the folder while the store is on, else None
 _SOURCE_HASH: list = []
 
 
 def programs_dir() -> Path | None:
     """The folder of the store: ``<JAX's compilation cache folder>-programs`` (default
-    ``~/.cache/diffastro_bayes/jax-programs``); ``None`` when JAX's cache is off."""
+    ``~/.cache/diffastro_bayes/jax-programs``); ``None`` when JAX's cache is off or
+    :data:`PROGRAMS_ENV` is ``0``."""
     cfg = jax.config
     if not cfg.jax_enable_compilation_cache or not cfg.jax_compilation_cache_dir:
+        return None
+    if os.environ.get(PROGRAMS_ENV, "").strip().lower() in ("0", "false", "no", "off"):
         return None
     return Path(str(cfg.jax_compilation_cache_dir).rstrip("/\\") + "-programs")
 

@@ -93,6 +93,15 @@ def _version() -> str:
         return "unknown"
 
 
+class _LazyVersion(argparse._VersionAction):
+    """``--version``: the installed version, looked up only when asked for
+    (``importlib.metadata`` takes 0.1-0.5 s, which every command paid when building its parser)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        self.version = f"diffastro {_version()}"
+        super().__call__(parser, namespace, values, option_string)
+
+
 def _command_in(argv) -> str | None:
     for a in argv:
         if not a.startswith("-"):
@@ -111,12 +120,12 @@ def build_parser(command: str | None = "*") -> argparse.ArgumentParser:
                "Every command takes -v (more messages) and -q (no progress bars or notes; -qq: errors only); messages "
                "go to stderr, results to stdout. 'diffastro COMMAND --help' explains each command and shows its "
                "defaults.")
-    p.add_argument("--version", action="version", version=f"diffastro {_version()}")
+    p.add_argument("--version", action=_LazyVersion, help="show the version and exit")
     p.add_argument("--no-jax-cache", action="store_true",
-                   help="do not use JAX's persistent compilation cache (default: on, in "
-                        "$XDG_CACHE_HOME/diffastro_bayes/jax or ~/.cache/diffastro_bayes/jax, so that a repeated "
-                        "command skips most compilation; DIFFASTRO_JAX_CACHE=0 turns it off, "
-                        "DIFFASTRO_JAX_CACHE=FOLDER moves it)")
+                   help="do not use JAX's persistent compilation cache nor the compiled programs kept beside it "
+                        "(default: on, in $XDG_CACHE_HOME/diffastro_bayes/jax and jax-programs, or "
+                        "~/.cache/diffastro_bayes/..., so that a repeated command skips tracing and compiling; "
+                        "DIFFASTRO_JAX_CACHE=0 turns both off, DIFFASTRO_JAX_CACHE=FOLDER moves them)")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     modules = sorted({m for m, _ in COMMANDS.values()}) if command == "*" else (
         [COMMANDS[command][0]] if command in COMMANDS else [])
@@ -126,7 +135,8 @@ def build_parser(command: str | None = "*") -> argparse.ArgumentParser:
         sp.formatter_class = DefaultsFormatter
         add_common_options(sp)
         sp.add_argument("--no-jax-cache", action="store_true", default=argparse.SUPPRESS,
-                        help="do not use JAX's persistent compilation cache (see diffastro --help)")
+                        help="do not use JAX's persistent compilation cache nor its compiled programs (see "
+                             "diffastro --help)")
     for name, (_, help_) in COMMANDS.items():
         if name not in sub.choices:
             sub.add_parser(name, help=help_, add_help=False)
@@ -151,7 +161,10 @@ def main(argv=None) -> int:
     if threading.current_thread() is threading.main_thread():
         old_term = signal.signal(signal.SIGTERM, on_sigterm)
     try:
-        args.func(args)  # warnings keep Python's default filters (no forced "default" action)
+        from diffastro_bayes.io import programs
+
+        with programs.persistent():  # compiled programs kept across commands (off with the JAX cache)
+            args.func(args)  # warnings keep Python's default filters (no forced "default" action)
     except errors.USER_ERRORS as err:
         logger.error(f"diffastro {args.command}: error: {err}")
         return 2

@@ -102,7 +102,11 @@ def test_catalogue_ids_and_unobservable_targets():
 def test_synthetic_target_parallaxes_follow_the_fields_magnitude_law():
     """Targets draw parallaxes like the field's stars of their G (lognormal about
     ``parallax_median_mas(G)``), not one flat median for every magnitude."""
-    from diffastro_bayes.physics.catalogue import PARALLAX_SIGMA_LN, Catalogue, parallax_median_mas
+    from diffastro_bayes.physics.catalogue import (
+        PARALLAX_SIGMA_LN,
+        Catalogue,
+        parallax_median_mas,
+    )
     from diffastro_bayes.simulate.targets import add_targets
 
     empty = Catalogue(**{k: np.zeros(0, np.int64 if k == "source_id" else float)

@@ -29,14 +29,24 @@ Parameters and priors (stated; :class:`OrbitPrior`):
 
 The model is linear in ``beta = (ds, A, B, F, G)`` given ``(period, ecc, tperi)``:
 ``beta`` is marginalised analytically, NUTS samples the three non-linear parameters,
-and each draw's ``beta`` is then drawn from its exact Gaussian conditional.  The chains
-start at the best point of a grid over (period, ecc, phase) (the posterior of the period
-has aliases; the grid puts every chain in the highest peak).
+and each draw's ``beta`` is then drawn from its exact Gaussian conditional.
+
+Period aliases (:func:`sample`): over a day the transits are clustered by the 6 h spin
+and the period posterior has aliases of comparable mass, which a single chain does not
+cross.  A grid scan splits log P into windows, one per alias of most mass; NUTS samples
+each window's restricted posterior and the windows are mixed in proportion to their
+posterior mass, estimated by bridge sampling.  Chosen over tempering (which needs a
+ladder of temperatures tuned per target and still mixes slowly between modes this
+narrow) and over a grid in log P with NUTS over the rest (a NUTS run per grid point:
+thousands); the windows' masses are checked against a dense-grid integration in
+``tests/test_orbit_posterior.py``.
 """
 
 from __future__ import annotations
 
 import functools
+import itertools
+import logging
 from typing import NamedTuple
 
 import jax
@@ -44,9 +54,11 @@ import jax.numpy as jnp
 import numpy as np
 import numpyro
 import numpyro.distributions as dist
-from numpyro.infer import MCMC, NUTS, init_to_value
+from numpyro.infer import MCMC, NUTS
 
 from diffastro_bayes.physics import orbit as O
+
+logger = logging.getLogger(__name__)
 
 
 class OrbitData(NamedTuple):
@@ -113,9 +125,25 @@ def conditional(d: OrbitData, prior: OrbitPrior, period, ecc, tperi):
     return logml, mean, Lq
 
 
-def model(d: OrbitData, prior: OrbitPrior):
-    """The NumPyro model over (log_period, ecc, phase vector); ``beta`` marginalised."""
-    log_p = numpyro.sample("log_period", dist.Uniform(np.log(prior.p_min), np.log(prior.p_max)))
+
+def pad(d: OrbitData, n: int) -> OrbitData:
+    """``d`` with ``n - len(d.y)`` empty rows appended (``y, Ms, Jpos = 0``, ``K``'s
+    block the identity, ``t = 0``): the same likelihood to rounding, one array shape for
+    targets of different row counts (so that the jitted sampler is reused)."""
+    m = n - d.y.shape[0]
+    if m <= 0:
+        return d
+    L = jnp.block([[d.L, jnp.zeros((d.L.shape[0], m))], [jnp.zeros((m, d.L.shape[0])), jnp.eye(m)]])
+    z = functools.partial(jnp.pad, mode="constant")
+    return d._replace(y=z(d.y, (0, m)), Ms=z(d.Ms, ((0, m), (0, 0))), Jpos=z(d.Jpos, ((0, m), (0, 0))),
+                      t=z(d.t, (0, m)), L=L)
+
+
+def model(d: OrbitData, prior: OrbitPrior, lo, hi):
+    """The NumPyro model over (log_period, ecc, phase vector), ``beta`` marginalised, the
+    period restricted to the window ``lo <= log_period <= hi`` (one mode; traced, like
+    the data: one compilation for every window and target of the same shapes)."""
+    log_p = numpyro.sample("log_period", dist.Uniform(lo, hi))
     ecc = numpyro.sample("ecc", dist.Uniform(0.0, prior.e_max))
     v = numpyro.sample("phase_vec", dist.Normal(0.0, 1.0).expand([2]).to_event(1))
     period = jnp.exp(log_p)
@@ -126,7 +154,70 @@ def model(d: OrbitData, prior: OrbitPrior):
     numpyro.factor("marginal_likelihood", logml)
 
 
-def grid_start(d: OrbitData, prior: OrbitPrior, n_period: int = 300, eccs=(0.0, 0.3, 0.6), n_phase: int = 8):
+GRID_ECCS = (0.0, 0.3, 0.6)
+GRID_PHASES = 8
+
+
+def period_grid(d: OrbitData, prior: OrbitPrior, baseline: float, oversample: float = 20.0,
+                n_max: int = 6000) -> np.ndarray:
+    """Frequencies [1/d] of the period scan: uniform in frequency at ``1 / (oversample
+    baseline)`` (a periodogram's resolution is ~1 / baseline; at 10x the detection
+    threshold a peak is ~1/30 of that wide in log-likelihood terms), 300 .. ``n_max``."""
+    f0, f1 = 1.0 / prior.p_max, 1.0 / prior.p_min
+    n = int(np.clip(np.ceil((f1 - f0) * baseline * oversample), 300, n_max))
+    return np.linspace(f0, f1, n)
+
+
+def period_profile(d: OrbitData, prior: OrbitPrior, freq: np.ndarray):
+    """The log marginal likelihood on the (frequency x ecc x phase) grid (``GRID_ECCS``,
+    ``GRID_PHASES``): ``(freq, ecc * phase)`` array, and the grid's (ecc, phase) points."""
+    eccs = np.minimum(np.asarray(GRID_ECCS), prior.e_max * 0.99)
+    ph = np.arange(GRID_PHASES) / GRID_PHASES
+    ep = np.stack(np.meshgrid(eccs, ph, indexing="ij"), -1).reshape(-1, 2)
+    q = np.concatenate([np.repeat(-np.log(freq), len(ep))[:, None], np.tile(ep, (len(freq), 1))], 1)
+    return np.asarray(_grid_logml(d, prior, jnp.asarray(q))).reshape(len(freq), len(ep)), ep
+
+
+def period_windows(freq: np.ndarray, logml: np.ndarray, max_modes: int = 8, coverage: float = 0.99,
+                   min_mass: float = 1e-3) -> tuple[list[tuple[float, float]], float]:
+    """The basins of the grid's marginal posterior in log P (a basin: a peak between its
+    neighbouring minima) of most mass, as many as hold ``coverage`` of the grid's mass, at
+    most ``max_modes``, none below ``min_mass`` of the largest, as windows ``(lo, hi)`` in
+    log P, sorted; and the grid's estimate of the posterior mass outside them (reported,
+    not sampled)."""
+    lp = -np.log(freq)[::-1]  # ascending log P
+    # the grid's marginal over (ecc, phase), as mass per cell of a uniform-in-frequency grid: prior dlogP = df / f
+    lm = (np.logaddexp.reduce(logml, axis=1) - np.log(freq))[::-1]
+    m = np.exp(lm - lm.max())
+    interior = (m[1:-1] <= m[:-2]) & (m[1:-1] <= m[2:])
+    cuts = np.concatenate([[0], 1 + np.flatnonzero(interior), [len(m) - 1]])  # valley indices
+    mid = 0.5 * (lp[1:] + lp[:-1])
+    edge = np.concatenate([[lp[0]], mid, [lp[-1]]])  # cell edges: cell i is [edge[i], edge[i + 1]]
+    # basin k: the cells cuts[k] .. cuts[k + 1] - 1, its edges from the valley cells' midpoints
+    mass = np.array([m[a:b].sum() for a, b in itertools.pairwise(cuts)])
+    mass[-1] += m[-1]
+    order = np.argsort(mass)[::-1]
+    n_keep = min(max_modes, 1 + int(np.searchsorted(np.cumsum(mass[order]) / mass.sum(), coverage)))
+    keep = [k for k in sorted(order[:n_keep]) if mass[k] >= min_mass * mass.max()]
+    wins = [(float(edge[cuts[k]] if k else edge[0]), float(edge[cuts[k + 1]] if k + 1 < len(cuts) - 1 else edge[-1]))
+            for k in keep]
+    return wins, float(1.0 - mass[keep].sum() / mass.sum())
+
+
+def window_start(freq, logml, ep, lo, hi, e_max):
+    """The best grid point inside ``lo <= log P <= hi`` as (unconstrained) NUTS init values."""
+    lp = -np.log(freq)
+    inside = (lp >= lo) & (lp <= hi)
+    j = np.argmax(np.where(inside[:, None], logml, -np.inf))
+    i, k = np.unravel_index(j, logml.shape)
+    x = (np.clip(lp[i], lo + 1e-9 * (hi - lo), hi - 1e-9 * (hi - lo)) - lo) / (hi - lo)
+    e = max(ep[k, 0], 1e-3 * e_max) / e_max
+    ph = 2 * np.pi * ep[k, 1]
+    return {"log_period": np.log(x / (1 - x)), "ecc": np.log(e / (1 - e)),
+            "phase_vec": np.array([np.cos(ph), np.sin(ph)])}
+
+
+def grid_start(d: OrbitData, prior: OrbitPrior, n_period: int = 300, eccs=GRID_ECCS, n_phase: int = GRID_PHASES):
     """The best (log_period, ecc, phase) of a grid of the marginal posterior (all
     parameters' priors are flat on the grid, so the marginal likelihood ranks it)."""
     lp = np.linspace(np.log(prior.p_min), np.log(prior.p_max), n_period)
@@ -153,34 +244,173 @@ def _beta_draws(key, d, prior, period, ecc, tperi):
     return jax.vmap(one)(keys, period, ecc, tperi)
 
 
+def _log_density(d, prior, w, lo, hi):
+    """log of the posterior (unnormalised, the full prior's normalisation) in the bridge
+    coordinates ``w = (logit of log P in the window, logit(ecc / e_max), phase angle)``
+    (the phase vector's radius integrated out: the likelihood sees only its angle)."""
+    s1, s2 = jax.nn.sigmoid(w[0]), jax.nn.sigmoid(w[1])
+    log_p, ecc = lo + (hi - lo) * s1, prior.e_max * s2
+    period = jnp.exp(log_p)
+    tperi = period * (w[2] / (2.0 * jnp.pi) % 1.0)
+    logml = conditional(d, prior, period, ecc, tperi)[0]
+    return (logml - jnp.log(np.log(prior.p_max / prior.p_min)) + jnp.log((hi - lo) * s1 * (1 - s1))
+            + jnp.log(s2 * (1 - s2)) - jnp.log(2.0 * jnp.pi))
+
+
+_log_density_v = jax.jit(jax.vmap(_log_density, in_axes=(None, None, 0, None, None)), static_argnames=("prior",))
+
+
+def bridge_log_evidence(d: OrbitData, prior: OrbitPrior, log_period, ecc, phase, lo, hi, *, seed: int = 0,
+                        n_prop: int = 2000, n_iter: int = 200) -> float:
+    """log of the posterior mass (up to the constant shared by all windows) of the period
+    window ``[lo, hi]``: bridge sampling (Meng & Wong 1996; Gronau et al. 2017) between
+    the window's NUTS draws and a Gaussian fitted to half of them in the bridge
+    coordinates (``_log_density``), with the optimal bridge function, iterated.  Bridge
+    rather than Laplace: the window's posterior is often far from Gaussian (ecc at its
+    edge, the phase unconstrained for near-circular orbits), and bridge sampling needs
+    only overlap, not Gaussianity."""
+    x = (np.asarray(log_period) - lo) / (hi - lo)
+    e = np.asarray(ecc) / prior.e_max
+    eps = 1e-12
+    u1, u2 = np.log((x + eps) / (1 - x + eps)), np.log((e + eps) / (1 - e + eps))
+    ph = np.asarray(phase)
+    mu_ph = np.angle(np.mean(np.exp(1j * ph)))
+    ph = mu_ph + (ph - mu_ph + np.pi) % (2 * np.pi) - np.pi
+    w = np.stack([u1, u2, ph], 1)
+    fit, post = w[0::2], w[1::2]
+    mean, cov = fit.mean(0), np.cov(fit.T) + 1e-12 * np.eye(3)
+    rng = np.random.default_rng(seed)
+    prop = rng.multivariate_normal(mean, cov, n_prop)
+    ci = np.linalg.inv(cov)
+    logdet = np.linalg.slogdet(2 * np.pi * cov)[1]
+
+    def log_g(v):
+        r = v - mean
+        return -0.5 * np.einsum("ni,ij,nj->n", r, ci, r) - 0.5 * logdet
+
+    def log_q(v):
+        out = np.asarray(_log_density_v(d, prior, jnp.asarray(v), lo, hi))
+        return np.where(np.abs(v[:, 2] - mu_ph) <= np.pi, out, -np.inf)  # the angle's circle, once
+
+    l1 = log_q(post) - log_g(post)
+    l2 = log_q(prop) - log_g(prop)
+    n1, n2 = len(l1), len(l2)
+    s1, s2 = n1 / (n1 + n2), n2 / (n1 + n2)
+    shift = np.median(l1)
+    l1, l2 = l1 - shift, l2 - shift
+    log_r = 0.0
+    for _ in range(n_iter):
+        num = np.logaddexp.reduce(l2 - np.logaddexp(np.log(s1) + l2, np.log(s2) + log_r)) - np.log(n2)
+        den = np.logaddexp.reduce(-np.logaddexp(np.log(s1) + l1, np.log(s2) + log_r)) - np.log(n1)
+        new = num - den
+        if abs(new - log_r) < 1e-10:
+            break
+        log_r = new
+    return float(log_r + shift)
+
+
+@functools.lru_cache(maxsize=8)
+def _mcmc(num_warmup, num_samples, num_chains, max_tree_depth, target_accept):
+    """One MCMC object per sampler setting: with ``jit_model_args`` the data, the prior
+    and the window are arguments of the jitted sampler, which compiles once per data shape."""
+    kernel = NUTS(model, target_accept_prob=target_accept, max_tree_depth=max_tree_depth)
+    return MCMC(kernel, num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains,
+                chain_method="sequential", progress_bar=False, jit_model_args=True)
+
+
+ROW_BUCKET = 64
+"""Targets' row counts are padded up to a multiple of this (:func:`pad`): one compiled sampler."""
+
+
 def sample(d: OrbitData, prior: OrbitPrior, *, seed: int = 0, num_warmup: int = 250, num_samples: int = 250,
-           num_chains: int = 2, progress: bool = False, max_tree_depth: int = 7) -> dict:
-    """NUTS draws of the orbit posterior: a dict of flat arrays ``period, ecc, inc, omega,
-    node, tperi, a`` (``physics.orbit.ELEMENT_UNITS``), ``A, B, F, G`` and ``s`` (draws, ns)
-    (the target's reference-epoch position and proper motion), plus ``divergences`` and
-    ``r_hat`` (max over the sampled parameters), ``mean_steps`` (leapfrog steps per draw)."""
-    start = grid_start(d, prior)
-    kernel = NUTS(model, init_strategy=init_to_value(values=start), target_accept_prob=0.9,
-                  max_tree_depth=max_tree_depth)
-    mcmc = MCMC(kernel, num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains,
-                chain_method="vectorized", progress_bar=progress)
+           num_chains: int = 2, progress: bool = False, max_tree_depth: int = 7, max_modes: int = 8,
+           coverage: float = 0.99) -> dict:
+    """Draws of the orbit posterior, period aliases included (multi-mode).
+
+    A scan of the marginal likelihood over (frequency, ecc, phase) (:func:`period_grid`)
+    finds the basins of the period posterior; those of most mass, up to ``coverage`` of
+    it and at most ``max_modes``, are the windows (:func:`period_windows`).  NUTS samples each window's restricted posterior
+    (``num_chains`` chains, started at the window's best grid point; one compilation for
+    all windows and targets of the same shapes), the windows' posterior masses come from
+    bridge sampling (:func:`bridge_log_evidence`), and the windows' draws are mixed in
+    proportion to them (``num_chains * num_samples`` draws in all).  The posterior outside
+    the windows (the lesser aliases) is left out; the grid's estimate of its mass is
+    ``mass_outside``.
+
+    Returns a dict of flat arrays ``period, ecc, inc, omega, node, tperi, a``
+    (``physics.orbit.ELEMENT_UNITS``), ``A, B, F, G``, ``s`` (draws, ns) (the target's
+    reference-epoch position and proper motion) and ``mode`` (each draw's window), plus
+    ``modes`` (per window: ``lo, hi`` [log d], ``weight``, ``log_evidence``, ``r_hat``,
+    ``draws``: that window's own draws, a dict as above), ``mass_outside``, ``divergences``, ``r_hat`` (max
+    over windows of weight > 1 %, of log_period and ecc), ``mean_steps``."""
+    n_rows = int(d.y.shape[0])
+    real_t = np.asarray(d.t)
+    d = pad(d, -(-n_rows // ROW_BUCKET) * ROW_BUCKET)
+    freq = period_grid(d, prior, float(real_t.max() - real_t.min()))
+    logml, ep = period_profile(d, prior, freq)
+    windows, outside = period_windows(freq, logml, max_modes=max_modes, coverage=coverage)
+    mcmc = _mcmc(num_warmup, num_samples, num_chains, max_tree_depth, 0.9)
     key = jax.random.PRNGKey(seed)
-    k_run, k_beta = jax.random.split(key)
-    mcmc.run(k_run, d, prior, extra_fields=("diverging", "num_steps"))
-    s = mcmc.get_samples()
-    beta = _beta_draws(k_beta, d, prior, s["period"], s["ecc"], s["tperi"])
+    modes, n_div, steps = [], 0, []
+    from numpyro.diagnostics import split_gelman_rubin
+
+    if progress:
+        logger.info("orbit posterior: %d period windows, grid mass outside them %.3g", len(windows), outside)
+    for j, (lo, hi) in enumerate(windows):
+        key, k_run, k_beta = jax.random.split(key, 3)
+        start = window_start(freq, logml, ep, lo, hi, prior.e_max)
+        init = {k: np.broadcast_to(v, (num_chains, *np.shape(v))).copy() for k, v in start.items()}
+        if num_chains > 1:  # a small spread, so that r_hat means something
+            init["phase_vec"] = init["phase_vec"] * (1 + 0.01 * np.arange(num_chains))[:, None]
+        mcmc.run(k_run, d, prior, jnp.asarray(lo), jnp.asarray(hi), init_params=init,
+                 extra_fields=("diverging", "num_steps"))
+        s = mcmc.get_samples()
+        grouped = mcmc.get_samples(group_by_chain=True)
+        r_hat = max(float(np.max(np.asarray(split_gelman_rubin(np.asarray(grouped[k])))))
+                    for k in ("log_period", "ecc")) if num_chains > 1 else float("nan")
+        ex = mcmc.get_extra_fields()
+        n_div += int(np.sum(np.asarray(ex["diverging"])))
+        steps.append(float(np.mean(np.asarray(ex["num_steps"]))))
+        phase = np.arctan2(np.asarray(s["phase_vec"][:, 1]), np.asarray(s["phase_vec"][:, 0]))
+        log_z = bridge_log_evidence(d, prior, s["log_period"], s["ecc"], phase, lo, hi, seed=seed + j)
+        modes.append({"lo": lo, "hi": hi, "log_evidence": log_z, "r_hat": r_hat,
+                      "draws": _elements(d, prior, k_beta, s, n_rows)})
+    log_z = np.array([m["log_evidence"] for m in modes])
+    weight = np.exp(log_z - np.logaddexp.reduce(log_z))
+    n_total = num_chains * num_samples
+    counts = _counts(weight, n_total)
+    rng = np.random.default_rng(seed)
+    picks = []
+    for j, (m, w, c) in enumerate(zip(modes, weight, counts)):
+        m["weight"] = float(w)
+        picks.append((j, rng.choice(len(m["draws"]["period"]), size=c, replace=False)))
+    out = {k: np.concatenate([modes[j]["draws"][k][idx] for j, idx in picks])
+           for k in modes[0]["draws"]}
+    out["mode"] = np.concatenate([np.full(len(idx), j) for j, idx in picks])
+    out["modes"] = modes
+    out["mass_outside"] = outside
+    out["divergences"] = n_div
+    out["r_hat"] = max([m["r_hat"] for m in modes if m["weight"] > 0.01] or [float("nan")])
+    out["mean_steps"] = float(np.mean(steps))
+    return out
+
+
+def _counts(weight, n):
+    """Integer draw counts per window summing to ``n``, proportional to ``weight`` (largest remainders)."""
+    raw = np.asarray(weight) * n
+    c = np.floor(raw).astype(int)
+    c[np.argsort(raw - c)[::-1][: n - c.sum()]] += 1
+    return c
+
+
+def _elements(d, prior, key, s, n_rows):
+    """Each NUTS draw's linear parameters (exact conditional) and orbital elements."""
+    beta = _beta_draws(key, d, prior, s["period"], s["ecc"], s["tperi"])
     ns = d.Ms.shape[1]
     A, B, F, G = (beta[:, ns + i] for i in range(4))
     a, inc, omega, node = O.elements_from_thiele_innes(A, B, F, G)
-    from numpyro.diagnostics import split_gelman_rubin
-
-    grouped = mcmc.get_samples(group_by_chain=True)
-    r_hat = max(float(np.max(np.asarray(split_gelman_rubin(np.asarray(grouped[k]))))) for k in ("log_period", "ecc"))
     named = {"period": s["period"], "ecc": s["ecc"], "inc": inc, "omega": omega, "node": node, "tperi": s["tperi"],
              "a": a, "A": A, "B": B, "F": F, "G": G}
     out = {k: np.asarray(v) for k, v in named.items()}
     out["s"] = np.asarray(d.s_hat[None] + beta[:, :ns])
-    out["divergences"] = int(np.sum(np.asarray(mcmc.get_extra_fields()["diverging"])))
-    out["r_hat"] = r_hat
-    out["mean_steps"] = float(np.mean(np.asarray(mcmc.get_extra_fields()["num_steps"])))
     return out

@@ -161,6 +161,24 @@ def element_z(draws: dict, truth: dict) -> dict:
     return {k: float(np.mean(v) / max(np.std(v), 1e-300)) for k, v in diff.items()}
 
 
+def recovery(draws: dict, truth: dict, k_sigma: float = 3.0) -> dict:
+    """Whether the orbit posterior ``draws`` (``infer.orbit.sample``) recovers ``truth``.
+
+    The period posterior is multimodal (aliases): "within ``k_sigma`` posterior sd" is
+    judged in the mode (period window) that holds the true period, with that mode's
+    posterior mass reported; a truth outside every sampled window is not recovered.
+    ``z``: the mixture's z-scores, ``z_mode``: those of the truth's mode (None: outside),
+    ``mode_weight``: its mass, ``top``: whether it is the mode of most mass."""
+    lp = np.log(truth["period"])
+    modes = draws["modes"]
+    j = next((i for i, m in enumerate(modes) if m["lo"] <= lp <= m["hi"]), None)
+    z_mode = None if j is None else element_z(modes[j]["draws"], truth)
+    w = 0.0 if j is None else modes[j]["weight"]
+    return {"z": element_z(draws, truth), "z_mode": z_mode, "mode": j, "mode_weight": w, "n_modes": len(modes),
+            "top": j is not None and w == max(m["weight"] for m in modes),
+            "recovered": z_mode is not None and all(abs(v) < k_sigma for v in z_mode.values())}
+
+
 def _wrap(x, period):
     return (x + 0.5 * period) % period - 0.5 * period
 

@@ -367,7 +367,7 @@ def sample(d: OrbitData, prior: OrbitPrior, *, seed: int = 0, num_warmup: int = 
         s = mcmc.get_samples()
         grouped = mcmc.get_samples(group_by_chain=True)
         r_hat = max(float(np.max(np.asarray(split_gelman_rubin(np.asarray(grouped[k])))))
-                    for k in ("log_period", "ecc")) if num_chains > 1 else float("nan")
+                    for k in ("log_period", "ecc"))  # split r_hat: also for one chain
         ex = mcmc.get_extra_fields()
         n_div += int(np.sum(np.asarray(ex["diverging"])))
         steps.append(float(np.mean(np.asarray(ex["num_steps"]))))

@@ -32,7 +32,8 @@
 #    marginalised).
 #
 # Sizes: the default card (G < 16, 8 transits = 24 h). With `DIFFASTRO_NB_SMALL=1` (the
-# test suite): 4 transits x 4 columns, G < 14, and a short NUTS run.
+# test suite): 4 transits x 4 columns, G < 14, and a short NUTS run over at most two period
+# aliases.
 
 # %%
 import os
@@ -52,7 +53,7 @@ ORBIT = {"a_uas": 1500.0, "period_d": 0.3, "ecc": 0.3, "inc_deg": 50.0, "omega_d
          "tperi_d": 0.1}
 card = cards.load_card("default", {**SIZE, "targets": {"n": 1, "radius_max_deg": 0.05, "gmag": 15.0,
                                                       "orbit": ORBIT}})
-NUTS = {"num_warmup": 100, "num_samples": 100, "num_chains": 1} if SMALL else {}
+NUTS = {"num_warmup": 100, "num_samples": 100, "num_chains": 1, "max_modes": 2} if SMALL else {}
 SEED = 1
 print(card["name"], "| G <", card["scenario"]["gmag_max"], "|", card["scan"]["n_transits"], "transits | orbit:",
       ORBIT)
@@ -102,7 +103,8 @@ print(f"orbit-free fit: chi2 / n of the AL residuals = {np.mean(geo.r[al] ** 2):
 # position and proper motion), uniform eccentricity in [0, 0.9], uniform periastron
 # phase, Thiele-Innes constants N(0, (1000 uas)^2). NUTS samples (period, ecc, phase);
 # the position, proper motion and Thiele-Innes constants are drawn from their exact
-# Gaussian conditional.
+# Gaussian conditional. The period posterior has aliases: a grid scan finds them, NUTS
+# samples each, and bridge sampling weighs them (`draws["modes"]`).
 
 # %%
 prior = orbit_model.OrbitPrior(p_min=0.05, p_max=1.5, ti_sd=1000.0 * C.UAS2RAD)
@@ -110,6 +112,8 @@ draws = orbit_model.sample(d, prior, seed=SEED, **NUTS)
 truth = orbit_study.truth_elements(sim, geo.source_id)
 z = orbit_study.element_z(draws, truth)
 print(f"orbit posterior: {len(draws['period'])} draws, {draws['divergences']} divergences, r_hat {draws['r_hat']:.3f}")
+for m in draws["modes"]:
+    print(f"  period alias {np.exp(m['lo']):.4f} .. {np.exp(m['hi']):.4f} d: posterior mass {m['weight']:.3f}")
 unit = {"period": (1.0, "d"), "ecc": (1.0, ""), "inc": (C.DEG2RAD, "deg"), "omega": (C.DEG2RAD, "deg"),
         "node": (C.DEG2RAD, "deg"), "tperi": (1.0, "d"), "a": (C.UAS2RAD, "uas")}
 for k in orbit_study.ELEMENTS:

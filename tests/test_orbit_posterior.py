@@ -274,6 +274,14 @@ def test_orbit_recovered_at_ten_times_threshold():
     orbits").  The period posterior has aliases (8 transits clustered by the 6 h spin):
     "within 3 sd" is judged in the mode that holds the true period
     (``orbit_study.recovery``), and that mode's posterior mass is printed."""
+    ok, top, mass = _recovery(range(2))
+    print(f"orbit recovered within 3 sd (in the truth's mode): {sum(ok)} of {len(ok)}; the truth's mode the top "
+          f"mode in {sum(top)}; its mass: median {np.median(mass):.3f}, min {np.min(mass):.3f}")
+    assert sum(ok) >= 18
+
+
+def _recovery(seeds):
+    """The cases of the test above for ``seeds``: (recovered, truth's mode on top, its mass) lists."""
     from diffastro_bayes.simulate.forward import simulate
 
     base = _card(size={}, gmag=15.0, orbit={**ORBIT, "a_uas": 0.0}, n=10)
@@ -284,7 +292,7 @@ def test_orbit_recovered_at_ten_times_threshold():
     card = cards.override(base, {"targets": {"orbit": orbit}})
     prior = IO.OrbitPrior(p_min=0.05, p_max=1.5, ti_sd=10.0 * thr * C.UAS2RAD)
     ok, top, mass = [], [], []
-    for seed in range(2):
+    for seed in seeds:
         sim = simulate(card, seed=seed)
         for g in S.orbit_geometry(sim, card):
             dr = S.posterior(g, prior, seed=seed)
@@ -296,11 +304,9 @@ def test_orbit_recovered_at_ten_times_threshold():
             print(f"seed {seed} target {g.source_id}: threshold {thr:.0f} uas, a = {orbit['a_uas']:.0f} uas, "
                   f"{rec['n_modes']} modes (grid mass outside {dr['mass_outside']:.3f}), the truth's mode "
                   f"{rec['mode']} of mass {rec['mode_weight']:.3f} (top: {rec['top']}), {dr['divergences']} "
-                  f"divergences, r_hat {dr['r_hat']:.3f}: " + " ".join(f"{k} {v:+.2f}" for k, v in z.items()),
+                  f"divergences, r_hat {dr['r_hat']:.3f}, mixture period z {rec['z']['period']:+.1f}; in the mode: " + " ".join(f"{k} {v:+.2f}" for k, v in z.items()),
                   flush=True)
-    print(f"orbit recovered within 3 sd (in the truth's mode): {sum(ok)} of {len(ok)}; the truth's mode the top "
-          f"mode in {sum(top)}; its mass: median {np.median(mass):.3f}, min {np.min(mass):.3f}")
-    assert sum(ok) >= 18
+    return ok, top, mass
 
 
 def test_orbit_report_refuses_bad_input_in_one_line(tmp_path, capsys):

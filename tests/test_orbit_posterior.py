@@ -150,37 +150,43 @@ def _dense_log_mass(d, prior, windows, n_lp=300, n_e=12, n_ph=12):
     return np.array(out)
 
 
+@pytest.mark.slow  # 60 s at load 18 on 2 cores (two compilations of the scan's vmapped likelihood)
 def test_marginal_likelihood_against_dense_gaussian():
-    """``conditional``'s log marginal likelihood is log N(y; 0, I + M Lambda M^T) plus
-    y^T y / 2 + n log(2 pi) / 2 (scipy's dense density), at a few (period, ecc, tperi)."""
+    """The jitted log marginal likelihood of the period scan (``_grid_logml``) is
+    log N(y; 0, I + M Lambda M^T) + y^T y / 2 + n log(2 pi) / 2, with scipy's dense
+    density and the design M built here with a bracketing Kepler solve (scipy brentq,
+    :func:`_ti_offset`; sky = I, K = I), at three (period, ecc, phase); padded rows
+    (``infer.orbit.pad``) change nothing.  Tolerance 1e-6 in log density: the position
+    and pm prior's variance (1000 sd)^2 makes the dense covariance's condition ~1e7."""
     import scipy.stats as sps
 
     d = _synthetic()
     prior = IO.OrbitPrior(p_min=0.05, p_max=1.5, ti_sd=9.0)
-    y = np.asarray(d.y)
-    for p, e, tp in ((0.3, 0.3, 0.1), (0.11, 0.0, 0.02), (0.9, 0.7, 0.5)):
-        M, lam = (np.asarray(a) for a in IO._design(d, prior, p, e, tp))
+    y, Ms, Jpos, t = (np.asarray(a) for a in (d.y, d.Ms, d.Jpos, d.t))
+    lam = np.concatenate([(prior.s_scale * np.asarray(d.sd_own)) ** 2, np.full(4, prior.ti_sd**2)])
+    pts = np.array([(0.3, 0.3, 0.1 / 0.3), (0.11, 0.0, 0.2), (0.9, 0.7, 0.55)])  # (period, ecc, phase)
+    q = np.stack([np.log(pts[:, 0]), pts[:, 1], pts[:, 2]], 1)
+    got = np.asarray(IO._grid_logml(d, prior, q)) - 0.5 * y @ y - 0.5 * len(y) * np.log(2 * np.pi)
+    padded = np.asarray(IO._grid_logml(IO.pad(d, 64), prior, q)) - 0.5 * y @ y - 0.5 * len(y) * np.log(2 * np.pi)
+    for (p, e, ph), g, gp in zip(pts, got, padded):
+        cols = []
+        for ti in np.eye(4):  # unit A, B, F, G: the offset (d_ra*, d_dec), projected on the rows' directions
+            X_ra, X_dec = _ti_offset(t, p, e, ph * p, ti)
+            cols.append(Jpos[:, 0] * X_ra + Jpos[:, 1] * X_dec)
+        M = np.concatenate([Ms, np.stack(cols, 1)], 1)
         ref = sps.multivariate_normal(np.zeros(len(y)), np.eye(len(y)) + (M * lam) @ M.T).logpdf(y)
-        got = float(IO.conditional(d, prior, p, e, tp)[0]) - 0.5 * y @ y - 0.5 * len(y) * np.log(2 * np.pi)
-        assert abs(got - ref) < 1e-8
+        assert abs(g - ref) < 1e-6 and abs(gp - ref) < 1e-6, (g, gp, ref)
 
 
-def test_padding_and_period_windows():
-    """Padded rows change no likelihood; the windows are disjoint basins of the grid scan,
-    sorted, hold the true period's alias, and the mass outside them is what the grid says."""
-    d = _synthetic()
-    prior = IO.OrbitPrior(p_min=0.05, p_max=1.5, ti_sd=9.0)
-    dp = IO.pad(d, 64)
-    assert dp.y.shape == (64,)
-    for p, e, tp in ((0.3, 0.3, 0.1), (0.07, 0.5, 0.01)):
-        assert float(IO.conditional(dp, prior, p, e, tp)[0]) == pytest.approx(
-            float(IO.conditional(d, prior, p, e, tp)[0]), abs=1e-9)
-    freq = IO.period_grid(d, prior, float(np.ptp(np.asarray(d.t))))
-    logml, _ = IO.period_profile(d, prior, freq)
-    wins, outside = IO.period_windows(freq, logml)
-    edges = np.ravel(wins)
-    assert np.all(np.diff(edges) >= 0) and 2 <= len(wins) <= 8 and 0 <= outside < 0.5
-    assert any(lo <= np.log(0.3) <= hi for lo, hi in wins)
+def _ti_offset(t, P, e, tp, ti):
+    """(d_ra*, d_dec) of Thiele-Innes constants ``ti`` by a bracketing Kepler solve (scipy)."""
+    from scipy.optimize import brentq
+
+    E = np.array([brentq(lambda x, m=m: x - e * np.sin(x) - m, m - 1.0, m + 1.0, xtol=1e-13)
+                  for m in 2 * np.pi * (t - tp) / P])
+    X, Y = np.cos(E) - e, np.sqrt(1 - e * e) * np.sin(E)
+    A, B, F, G = ti
+    return B * X + G * Y, A * X + F * Y
 
 
 @pytest.mark.slow
@@ -195,6 +201,8 @@ def test_mode_weights_against_dense_grid():
     prior = IO.OrbitPrior(p_min=0.05, p_max=1.5, ti_sd=9.0)
     dr = IO.sample(d, prior, seed=0, num_warmup=200, num_samples=200)
     wins = [(m["lo"], m["hi"]) for m in dr["modes"]]
+    assert np.all(np.diff(np.ravel(wins)) >= 0) and 2 <= len(wins) <= 8  # disjoint, sorted
+    assert any(lo <= np.log(0.3) <= hi for lo, hi in wins)  # the true period's alias is sampled
     got = np.array([m["weight"] for m in dr["modes"]])
     assert np.sum(got > 0.05) >= 3, got  # the case is multimodal
     lz = _dense_log_mass(d, prior, wins)

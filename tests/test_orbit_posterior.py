@@ -236,6 +236,7 @@ def _sbc_ranks(d, prior, n_sims, seed, nuts):
         dr = IO.sample(d._replace(y=y), prior, seed=seed + k, **nuts)
         thin = slice(None, None, max(1, len(dr["period"]) // 99))
         ranks.append([int(np.sum(dr[nm][thin][:99] < truth[nm])) for nm in names])
+        print(f"SBC simulation {k}: {len(dr['modes'])} modes, ranks {ranks[-1]}", flush=True)
     return np.asarray(ranks), names
 
 

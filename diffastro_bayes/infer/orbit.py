@@ -359,8 +359,9 @@ def sample(d: OrbitData, prior: OrbitPrior, *, seed: int = 0, num_warmup: int = 
     for j, (lo, hi) in enumerate(windows):
         key, k_run, k_beta = jax.random.split(key, 3)
         start = window_start(freq, logml, ep, lo, hi, prior.e_max)
-        init = {k: np.broadcast_to(v, (num_chains, *np.shape(v))).copy() for k, v in start.items()}
+        init = start  # numpyro: a leading chain axis only for several chains
         if num_chains > 1:  # a small spread, so that r_hat means something
+            init = {k: np.broadcast_to(v, (num_chains, *np.shape(v))).copy() for k, v in start.items()}
             init["phase_vec"] = init["phase_vec"] * (1 + 0.01 * np.arange(num_chains))[:, None]
         mcmc.run(k_run, d, prior, jnp.asarray(lo), jnp.asarray(hi), init_params=init,
                  extra_fields=("diverging", "num_steps"))

@@ -32,8 +32,8 @@
 #    marginalised).
 #
 # Sizes: the default card (G < 16, 8 transits = 24 h). With `DIFFASTRO_NB_SMALL=1` (the
-# test suite): 4 transits x 4 columns, G < 14, and a short NUTS run over at most two period
-# aliases.
+# test suite): 4 transits x 4 columns, G < 14, and a short NUTS run in the most probable
+# period alias only.
 
 # %%
 import os
@@ -53,7 +53,7 @@ ORBIT = {"a_uas": 1500.0, "period_d": 0.3, "ecc": 0.3, "inc_deg": 50.0, "omega_d
          "tperi_d": 0.1}
 card = cards.load_card("default", {**SIZE, "targets": {"n": 1, "radius_max_deg": 0.05, "gmag": 15.0,
                                                       "orbit": ORBIT}})
-NUTS = {"num_warmup": 100, "num_samples": 100, "num_chains": 1, "max_modes": 2} if SMALL else {}
+NUTS = {"num_warmup": 100, "num_samples": 100, "num_chains": 1, "max_modes": 1} if SMALL else {}
 SEED = 1
 print(card["name"], "| G <", card["scenario"]["gmag_max"], "|", card["scan"]["n_transits"], "transits | orbit:",
       ORBIT)

@@ -25,6 +25,7 @@ matplotlib importer); ``cli``.  See ``docs/design.md``.
 
 from __future__ import annotations
 
+import logging
 import os
 import sys
 
@@ -59,6 +60,28 @@ def jax_cache_dir(environ=None) -> str | None:
     return os.path.join(base, "diffastro_bayes", "jax")
 
 
+def cache_folder_usable(folder: str) -> bool:
+    """Whether ``folder`` can hold the cache: it is, or can be made, a writable folder
+    (probed by making it; what the probe made is removed again, so nothing is left behind
+    when the cache is then turned off)."""
+    path = os.path.abspath(folder)
+    made, p = [], path
+    while not os.path.exists(p) and os.path.dirname(p) != p:
+        made.append(p)  # deepest first
+        p = os.path.dirname(p)
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:
+        return False
+    ok = os.path.isdir(path) and os.access(path, os.W_OK | os.X_OK)
+    for d in made:
+        try:
+            os.rmdir(d)
+        except OSError:
+            break
+    return ok
+
+
 def configure_jax_cache(enabled: bool = True) -> str | None:
     """Turn JAX's persistent compilation cache on (in :func:`jax_cache_dir`) or off.
 
@@ -70,6 +93,11 @@ def configure_jax_cache(enabled: bool = True) -> str | None:
     folder in use, or ``None``."""
     jax = sys.modules.get("jax")
     folder = jax_cache_dir() if enabled else None
+    if folder is not None and not cache_folder_usable(folder):
+        # one line instead of a JAX warning per program; the commands run without the cache
+        logging.getLogger(__name__).warning(
+            "the compilation cache folder %s cannot be written: running without the cache (set %s to another folder, or to 0)", folder, JAX_CACHE_ENV)
+        folder, enabled = None, False
     if jax is None:
         for key in list(_OURS):  # undo only what this function set earlier
             if os.environ.get(key) == _OURS.pop(key):
@@ -106,4 +134,4 @@ def configure_jax_cache(enabled: bool = True) -> str | None:
 
 configure_jax_cache()
 
-__all__ = ["__version__", "configure_jax_cache", "jax_cache_dir"]
+__all__ = ["__version__", "cache_folder_usable", "configure_jax_cache", "jax_cache_dir"]

@@ -18,16 +18,18 @@ def test_import_switches_jax_to_float64():
     assert out.stdout.split() == ["float64", "float64"]
 
 
-def _fresh(code, tmp_path, **env_over):
+def _fresh(code, tmp_path, stderr=False, **env_over):
     """Run ``code`` in a new interpreter with HOME and XDG_CACHE_HOME in ``tmp_path`` (never
-    the real cache) and no JAX or diffastro cache settings but ``env_over``; its last line."""
+    the real cache) and no JAX or diffastro cache settings but ``env_over``; its last line
+    (and its stderr, with ``stderr``)."""
     env = {k: v for k, v in os.environ.items()
            if not k.startswith(("JAX_COMPILATION_CACHE", "JAX_PERSISTENT_CACHE", "JAX_ENABLE_COMPILATION"))
            and k != "DIFFASTRO_JAX_CACHE"}
     env.update({"HOME": str(tmp_path / "home"), "XDG_CACHE_HOME": str(tmp_path / "xdg"), **env_over})
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-3000:]
-    return out.stdout.strip().splitlines()[-1]
+    last = out.stdout.strip().splitlines()[-1]
+    return (last, out.stderr) if stderr else last
 
 
 _BEFORE = ("import os, sys, diffastro_bayes as d; assert 'jax' not in sys.modules; "
@@ -52,6 +54,18 @@ def test_compilation_cache_folder_and_opt_outs(tmp_path):
     own = tmp_path / "own"
     code = f"import jax; jax.config.update('jax_compilation_cache_dir', {str(own)!r}); " + _COMPILE
     assert _fresh(code, tmp_path) == str(own)
+
+
+def test_an_unwritable_cache_folder_is_one_line_and_no_cache(tmp_path):
+    """A cache folder that cannot be made (here: below a regular file) turns the cache off
+    with one warning line, instead of a JAX warning for every program compiled."""
+    (tmp_path / "afile").write_text("not a folder")
+    bad = str(tmp_path / "afile" / "cache")
+    last, err = _fresh(_BEFORE, tmp_path, stderr=True, DIFFASTRO_JAX_CACHE=bad)
+    assert last == "None false"
+    assert err.count("cannot be written") == 1 and bad in err
+    last, err = _fresh(_COMPILE, tmp_path, stderr=True, DIFFASTRO_JAX_CACHE=bad)
+    assert "UserWarning" not in err and err.count("cannot be written") == 1
 
 
 def test_no_jax_cache_flag_turns_the_cache_off(tmp_path):

@@ -252,3 +252,34 @@ def test_epsl7_tdcal_z_scores_over_20_seeds():
     assert np.all((0.93 < norm) & (norm < 1.05))
     assert abs(z.mean()) < 0.05
     assert 0.95 < z.std() < 1.05
+
+
+@pytest.mark.parametrize("ac_cal_prior, left", [(True, 1), (False, 2)])
+def test_a_segment_cell_with_too_few_stars_measured_ac_is_named(tiny_sim, ac_cal_prior, left):
+    """check_determined counts stars per (time segment, CCD) cell, not only per CCD: a cell of
+    segment 2 measured AC by ``left`` stars is refused, naming it (with a proper AC prior
+    segments 2.. need fit.SEGMENT_AC_MIN_STARS = 2, without it 3), though the whole CCD has
+    enough stars over both segments (the epsl7_tdcal seed-3 failure, one AC star per cell on
+    days 6 and 7, which the gauge analysis met as 23 unexplained null directions)."""
+    card = _card(TWO)
+    lay, data = fit.layout_from(tiny_sim, card), fit.data_from(tiny_sim, card)
+    seg, src = np.asarray(data.segment), np.asarray(data.source)
+    ccd = lay.ccd_index(data.fov, data.row, data.col)
+    obs = np.array(data.observed, bool)
+    fit.check_determined(lay, data, ac_cal_prior=ac_cal_prior)  # as simulated: determined
+    # the segment-2 cell with the most AC stars: keep AC on `left` of them only
+    cells = seg * lay.n_ccd + ccd
+    n = fit.ccd_counts(lay, data, per_segment=True)[1][1]
+    c = lay.n_ccd + int(np.argmax(n[lay.n_ccd:]))
+    assert n[c] > 3
+    in_cell = (cells == c) & obs[:, 1]
+    keep = np.unique(src[in_cell])[:left]
+    obs[in_cell & ~np.isin(src, keep), 1] = False
+    short = data._replace(observed=obs)
+    assert fit.ccd_counts(lay, short)[1][1][c - lay.n_ccd] >= 3  # the CCD over both segments has enough
+    f, rem = divmod(c - lay.n_ccd, lay.n_rows * lay.n_cols)
+    r, col = divmod(rem, lay.n_cols)
+    with pytest.raises(fit.errors.UnderdeterminedError,
+                       match=f"1 of {2 * lay.n_ccd} .segment, CCD. cells have fewer than {left + 1} stars measured AC.*"
+                             f"segment 2 {['preceding', 'following'][f]} FoV row {r + 1} AF{col + 1}: {left}"):
+        fit.check_determined(lay, short, ac_cal_prior=ac_cal_prior)

@@ -172,19 +172,64 @@ def check_determined(lay: Layout, data: PlateData, source_id=None, ccd_rows=None
                     + ("AF9 row 4 is the wave-front sensor (no observations): use scan.n_columns <= 8 or switch "
                        "model.calibration off" if n == 8 and stars_ccd[c] == 0 else
                        "Use a fainter magnitude limit (more stars) or switch model.calibration off"))
+        if lay.n_seg > 1:
+            _check_segments(lay, data, ccd_rows, ac_cal_prior)
 
 
-def ccd_counts(lay: Layout, data: PlateData):
+SEGMENT_AC_MIN_STARS = 2
+"""Distinct stars measured AC that every AF CCD needs within each calibration time segment
+after the first (``model.calibration_segment_days``) when short AC CCDs are otherwise left to
+``priors.cal`` (``ac_cal_prior``): segments 1.. have no prior of their own (their calibration
+hangs on the random walk, which the gauge analysis does not read), so a cell the data do not
+fix leaves null directions no candidate constraint fixes.  Measured (epsl7_tdcal, G < 15):
+seed 3 has 28 cells (days 6 and 7, AF2..AF8 of the last row, both FoVs) measured AC by one
+star (4 observations, spread 0.05 in L1(mu)) and stops with 23..25 such directions, all in
+those two segments' AC calibration and plates; seed 1 has 98 cells with two stars in every
+segment and solves.  Two is therefore a measured rule, not the 3 of a fully determined cell
+(docs/gauge.md, "Calibration in time segments")."""
+
+
+def _check_segments(lay: Layout, data: PlateData, ccd_rows, ac_cal_prior: bool) -> None:
+    """:func:`check_determined` per (time segment, CCD) cell: 3 distinct stars in each direction
+    within the segment (the rule of the whole CCD); with ``ac_cal_prior`` no AC count in segment
+    0 (``priors.cal``) and :data:`SEGMENT_AC_MIN_STARS` in segments 1...  Raises
+    :class:`errors.UnderdeterminedError` naming the short cells."""
+    _, stars = ccd_counts(lay, data, per_segment=True)  # (2, n_seg * n_ccd)
+    rows = list(range(1, lay.n_rows + 1)) if ccd_rows is None else [int(x) for x in ccd_rows]
+    for j, what in ((0, "AL"), (1, "AC")):
+        need = np.full((lay.n_seg, lay.n_ccd), 3)
+        if j == 1 and ac_cal_prior:
+            need[0], need[1:] = 0, SEGMENT_AC_MIN_STARS
+        n = stars[j].reshape(lay.n_seg, lay.n_ccd)
+        bad = np.argwhere(n < need)
+        if len(bad):
+            def cell(s, c):
+                f, rem = divmod(int(c), lay.n_rows * lay.n_cols)
+                r, col = divmod(rem, lay.n_cols)
+                return f"segment {s + 1} {['preceding', 'following'][f]} FoV row {rows[r]} AF{col + 1}: {n[s, c]}"
+            names = "; ".join(cell(s, c) for s, c in bad[:4]) + ("; ..." if len(bad) > 4 else "")
+            raise errors.UnderdeterminedError(
+                f"calibration block under-determined within a time segment: {len(bad)} of {n.size} (segment, CCD) "
+                f"cells have fewer than {int(need[bad[0][0], bad[0][1]])} stars measured {what} in their segment "
+                f"(stars in {names}); use longer segments (model.calibration_segment_days), a fainter magnitude limit "
+                "or one segment")
+
+
+def ccd_counts(lay: Layout, data: PlateData, per_segment: bool = False):
     """Measurements and distinct stars per calibration CCD and direction: two (2, n_ccd)
     integer arrays (row 0 AL, row 1 AC; CCDs in :meth:`plate.Layout.ccd_index` order),
     counting only what was measured (``data.observed``); a Sky Mapper row counts on its
     row's AF1 CCD, whose calibration it shares (with ``model.sm_calibration``, ``data.sm``
-    set, on none: the SM CCD has its own)."""
+    set, on none: the SM CCD has its own).  ``per_segment``: per (time segment, CCD) cell,
+    (2, n_seg * n_ccd) in :meth:`plate.Layout.cal_index`'s cell order."""
     src, observed = np.asarray(data.source), np.asarray(data.observed, bool)
     ccd = lay.ccd_index(data.fov, data.row, data.col)
+    n_cells = lay.n_ccd
+    if per_segment and data.segment is not None:
+        ccd = np.asarray(data.segment) * lay.n_ccd + ccd
+        n_cells = lay.n_seg * lay.n_ccd
     if data.sm is not None:  # model.sm_calibration: an SM row has its own calibration, not AF1's
         ccd = np.where(np.asarray(data.sm, bool), -1, ccd)
-    n_cells = lay.n_ccd
     n_obs = np.stack([np.bincount(ccd[observed[:, j] & (ccd >= 0)], minlength=n_cells) for j in (0, 1)])
     n_stars = np.stack([_distinct_per(ccd, src, observed[:, j], n_cells) for j in (0, 1)])
     return n_obs, n_stars

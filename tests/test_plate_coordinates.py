@@ -23,7 +23,11 @@ from diffastro_bayes.plate import predict_local
 from diffastro_bayes.plate.equations import predict_local_field_angles
 
 NOISELESS = {"effects.noise": False, "scan.n_columns": 4, "scenario.gmag_max": 14.0,
-             "observations.model": "all_2d"}  # the floors below were measured with every AF window 2-D
+             "observations.model": "all_2d",  # the floors below were measured with every AF window 2-D
+             # and with the weakly informative 1000 mas/yr pm prior: the default card's population
+             # prior (45 mas/yr) shrinks noiseless proper motions by ~(sd / 45 mas/yr)^2, which
+             # alone gives ~0.24 sd rms here and would hide what the plate coordinates do
+             "priors.pm.population": False}
 
 
 @pytest.fixture(scope="module")

@@ -162,11 +162,9 @@ def check_determined(lay: Layout, data: PlateData, source_id=None, ccd_rows=None
                             len(bad), n_cells, int(stars_ccd.min()), float(np.median(stars_ccd)))
             elif len(bad):
                 c = bad[0]
-                rows = list(range(1, lay.n_rows + 1)) if ccd_rows is None else [int(x) for x in ccd_rows]
-                f, rem = divmod(c, lay.n_rows * lay.n_cols)
-                r, n = divmod(rem, lay.n_cols)
+                fov, row, n = _ccd_label(lay, ccd_rows, c)
                 raise errors.UnderdeterminedError(
-                    f"calibration block under-determined: CCD ({['preceding', 'following'][f]} FoV, row {rows[r]}, "
+                    f"calibration block under-determined: CCD ({fov} FoV, row {row}, "
                     f"AF{n + 1}) has {stars_ccd[c]} stars measured {what} ({n_ccd[c]} observations), its 3 {what} "
                     f"coefficients need at least 3 stars; {len(bad)} of {n_cells} CCDs are short. "
                     + ("AF9 row 4 is the wave-front sensor (no observations): use scan.n_columns <= 8 or switch "
@@ -174,6 +172,15 @@ def check_determined(lay: Layout, data: PlateData, source_id=None, ccd_rows=None
                        "Use a fainter magnitude limit (more stars) or switch model.calibration off"))
         if lay.n_seg > 1:
             _check_segments(lay, data, ccd_rows, ac_cal_prior)
+
+
+def _ccd_label(lay: Layout, ccd_rows, c) -> tuple[str, int, int]:
+    """The field of view, the file's CCD row number and the 0-based AF column of calibration
+    cell ``c`` (:func:`ccd_counts`' order) for messages."""
+    rows = list(range(1, lay.n_rows + 1)) if ccd_rows is None else [int(x) for x in ccd_rows]
+    f, rem = divmod(int(c), lay.n_rows * lay.n_cols)
+    r, col = divmod(rem, lay.n_cols)
+    return ["preceding", "following"][f], rows[r], col
 
 
 SEGMENT_AC_MIN_STARS = 2
@@ -195,7 +202,6 @@ def _check_segments(lay: Layout, data: PlateData, ccd_rows, ac_cal_prior: bool) 
     0 (``priors.cal``) and :data:`SEGMENT_AC_MIN_STARS` in segments 1...  Raises
     :class:`errors.UnderdeterminedError` naming the short cells."""
     _, stars = ccd_counts(lay, data, per_segment=True)  # (2, n_seg * n_ccd)
-    rows = list(range(1, lay.n_rows + 1)) if ccd_rows is None else [int(x) for x in ccd_rows]
     for j, what in ((0, "AL"), (1, "AC")):
         need = np.full((lay.n_seg, lay.n_ccd), 3)
         if j == 1 and ac_cal_prior:
@@ -203,11 +209,9 @@ def _check_segments(lay: Layout, data: PlateData, ccd_rows, ac_cal_prior: bool) 
         n = stars[j].reshape(lay.n_seg, lay.n_ccd)
         bad = np.argwhere(n < need)
         if len(bad):
-            def cell(s, c):
-                f, rem = divmod(int(c), lay.n_rows * lay.n_cols)
-                r, col = divmod(rem, lay.n_cols)
-                return f"segment {s + 1} {['preceding', 'following'][f]} FoV row {rows[r]} AF{col + 1}: {n[s, c]}"
-            names = "; ".join(cell(s, c) for s, c in bad[:4]) + ("; ..." if len(bad) > 4 else "")
+            labels = [(s, c, *_ccd_label(lay, ccd_rows, c)) for s, c in bad[:4]]
+            names = "; ".join(f"segment {s + 1} {fov} FoV row {row} AF{col + 1}: {n[s, c]}"
+                              for s, c, fov, row, col in labels) + ("; ..." if len(bad) > 4 else "")
             raise errors.UnderdeterminedError(
                 f"calibration block under-determined within a time segment: {len(bad)} of {n.size} (segment, CCD) "
                 f"cells have fewer than {int(need[bad[0][0], bad[0][1]])} stars measured {what} in their segment "

@@ -101,7 +101,9 @@ print(f"orbit-free fit: chi2 / n of the AL residuals = {np.mean(geo.r[al] ** 2):
 # Priors (stated in `infer/orbit.py`): log-uniform period in [0.05, 1.5] d (over 24 h
 # only periods of hours to about a day are visible: longer orbits are absorbed by the
 # position and proper motion), uniform eccentricity in [0, 0.9], uniform periastron
-# phase, Thiele-Innes constants N(0, (1000 uas)^2). NUTS samples (period, ecc, phase);
+# phase, isotropic orientation (cos i, omega, node uniform), semi-major axis uniform in
+# [0, 2000] uas (importance weights from a Thiele-Innes N(0, (1000 uas)^2) proposal,
+# which is analytic given the period but not isotropic). NUTS samples (period, ecc, phase);
 # the position, proper motion and Thiele-Innes constants are drawn from their exact
 # Gaussian conditional. The period posterior has aliases: a grid scan finds them, NUTS
 # samples each, and bridge sampling weighs them (`draws["modes"]`).

@@ -122,6 +122,89 @@ def _synthetic(amp=3.0, seed=0, period=0.3, ecc=0.3):
     return d0._replace(y=y + rng.normal(size=n))
 
 
+def test_thiele_innes_volume_element_and_the_priors_it_implies():
+    """The Jacobian behind ``infer.orbit.log_weight``: |d(A, B, F, G) / d(a, cos i, omega,
+    node)| = a^3 (1 - cos^2 i), against jax's numerical Jacobian of ``thiele_innes`` to
+    1e-9 relative; the Gaussian prior's implied density of cos i (unweighted draws) is
+    (1 - c^2) / (1 + c^2)^2, not uniform (what biased inc high), and the weighted draws
+    have the stated prior: cos i and a uniform (a in [a_min, a_max]), omega and node
+    uniform.  Binned densities (10 bins): unweighted within 4 binomial sd of each bin's
+    expectation; weighted within 0.015 of 0.1 (the weights ~ 1 / sin^2 i have a heavy
+    tail near face-on, so an ESS-based sd (0.002 here) understates the error: 1-5 of
+    those seen over 5 seeds; without the weights the face-on bins hold 0.03)."""
+    import jax
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(3)
+    x = np.stack([rng.uniform(0.2, 3.0, 5), rng.uniform(-0.99, 0.99, 5), rng.uniform(0, 6.3, 5), rng.uniform(0, 6.3, 5)], 1)
+    J = jax.vmap(jax.jacfwd(lambda v: jnp.stack(O.thiele_innes(v[0], jnp.arccos(v[1]), v[2], v[3]))))(jnp.asarray(x))
+    assert np.all(np.abs(np.abs(np.linalg.det(np.asarray(J))) / (x[:, 0] ** 3 * (1 - x[:, 1] ** 2)) - 1.0) < 1e-9)
+    prior = IO.OrbitPrior(p_min=0.1, p_max=1.0, ti_sd=1.0, a_min=0.3, a_max=2.0)
+    ti = rng.normal(0.0, prior.ti_sd, (200_000, 4))
+    a, inc, omega, node = (np.asarray(v) for v in O.elements_from_thiele_innes(*ti.T))
+    c = np.cos(inc)
+    edges = np.linspace(-1, 1, 11)
+    ref = np.diff(edges / (1 + edges**2))  # the integral of (1 - c^2) / (1 + c^2)^2 over each bin (total 1)
+    got = np.histogram(c, edges)[0] / len(c)
+    assert np.all(np.abs(got - ref) < 4 * np.sqrt(ref * (1 - ref) / len(c)))
+    assert got[4] / got[0] > 5  # far from isotropic: 5.6x as many near edge-on as near face-on
+    w = np.exp(IO.log_weight(*ti.T, prior))
+    ess = w.sum() ** 2 / np.sum(w**2)
+    assert ess > 10_000, ess
+    for x, lo, hi in ((c, -1, 1), (a, prior.a_min, prior.a_max), (omega, 0, 2 * np.pi), (node, 0, np.pi)):
+        p = np.histogram(x, np.linspace(lo, hi, 11), weights=w)[0] / w.sum()
+        assert np.all(np.abs(p - 0.1) < 0.015), p
+    assert np.all(w[(a < prior.a_min) | (a > prior.a_max)] == 0)
+    # the SBC's generator draws the same prior
+    dr = IO.prior_draws(np.random.default_rng(4), prior, 20_000)
+    a2, inc2, _, _ = (np.asarray(v) for v in O.elements_from_thiele_innes(*dr.T))
+    for x, lo, hi in ((np.cos(inc2), -1, 1), (a2, prior.a_min, prior.a_max)):
+        p = np.histogram(x, np.linspace(lo, hi, 11))[0] / len(x)
+        assert np.all(np.abs(p - 0.1) < 4 * np.sqrt(0.09 / len(x))), p
+
+
+def test_isotropic_prior_removes_the_inclination_and_a_bias():
+    """A fixed orbit like the done-when's (i = 50, omega = 50, node = 110 deg, e = 0.3,
+    P = 0.3 d) of amplitude 10 on the synthetic target (AL sigma 1, AC 8x: the orbit's
+    across-scan part is loose), 60 noise realisations, at the true (P, e, tperi) (the
+    conditional of ``infer.orbit.conditional``, 2000 draws of the Thiele-Innes constants,
+    weighted by ``log_weight``): the mean z of inc and a over the realisations within
+    +-0.45 with the isotropic prior (a fixed truth need not give 0: +0.15 for both over 200
+    realisations, and 0.6 / sqrt(60) = 0.08 is the sampling sd of the mean: 0.15 + 4 x 0.075);
+    with the Gaussian Thiele-Innes prior it is > +0.5 (+1.05 and +0.67 over 200; the bias
+    of the 10x-threshold recovery)."""
+    import jax
+    import jax.numpy as jnp
+
+    P, e, tp = 0.3, 0.3, 0.1
+    truth = {"a": 10.0, "inc": np.radians(50.0)}
+    d0 = _synthetic(amp=0.0, seed=0, period=P, ecc=e)
+    cols = np.asarray(IO.orbit_columns(d0, P, e, tp))
+    ti = np.asarray(O.thiele_innes(truth["a"], truth["inc"], np.radians(50.0), np.radians(110.0)))
+    rng = np.random.default_rng(11)
+    ns = d0.Ms.shape[1]
+    z = {o: {"a": [], "inc": []} for o in ("isotropic", "gaussian")}
+    priors = {o: IO.OrbitPrior(p_min=0.05, p_max=1.5, ti_sd=truth["a"], isotropic=o == "isotropic") for o in z}
+    cond = jax.jit(IO.conditional, static_argnames=("prior",))  # the same Gaussian conditional for both priors
+    for _ in range(60):
+        d = d0._replace(y=jnp.asarray(cols @ ti + rng.normal(size=len(d0.y))))
+        _, mean, Lq = (np.asarray(v) for v in cond(d, priors["gaussian"], P, e, tp))
+        beta = mean + np.linalg.solve(Lq.T, rng.normal(size=(len(mean), 2000))).T
+        u = 0.5 * np.sum(beta[:, ns:] ** 2, 1)  # elements in numpy (the inverse of thiele_innes, as in physics/orbit.py)
+        v = beta[:, ns] * beta[:, ns + 3] - beta[:, ns + 1] * beta[:, ns + 2]
+        a = np.sqrt(u + np.sqrt(np.maximum(u**2 - v**2, 0)))
+        el = {"a": a, "inc": np.arccos(np.clip(v / a**2, -1, 1))}
+        for o, prior in priors.items():
+            w = np.exp(IO.log_weight(*beta[:, ns:].T, prior))
+            for k in ("a", "inc"):
+                m = np.sum(w * el[k]) / w.sum()
+                z[o][k].append((m - truth[k]) / np.sqrt(np.sum(w * (el[k] - m) ** 2) / w.sum()))
+    mean_z = {o: {k: float(np.mean(v)) for k, v in zo.items()} for o, zo in z.items()}
+    print("mean z over 60 realisations:", mean_z)
+    assert all(abs(v) < 0.45 for v in mean_z["isotropic"].values()), mean_z
+    assert all(v > 0.5 for v in mean_z["gaussian"].values()), mean_z
+
+
 def _dense_log_mass(d, prior, windows, n_lp=300, n_e=12, n_ph=12):
     """Independent reference: the log posterior mass of each log-period window by dense
     quadrature (midpoints in log P and phase, Gauss-Legendre in ecc) of the marginal
@@ -198,7 +281,7 @@ def test_mode_weights_against_dense_grid():
     window is a few %), and the grid's mass outside them within 0.03 of the dense
     integral's (~1 min on 2 loaded cores)."""
     d = _synthetic()
-    prior = IO.OrbitPrior(p_min=0.05, p_max=1.5, ti_sd=9.0)
+    prior = IO.OrbitPrior(p_min=0.05, p_max=1.5, ti_sd=9.0, isotropic=False)  # the reference's prior
     dr = IO.sample(d, prior, seed=0, num_warmup=200, num_samples=200)
     wins = [(m["lo"], m["hi"]) for m in dr["modes"]]
     assert np.all(np.diff(np.ravel(wins)) >= 0) and 2 <= len(wins) <= 8  # disjoint, sorted
@@ -226,7 +309,7 @@ def _sbc_ranks(d, prior, n_sims, seed, nuts):
     for k in range(n_sims):
         p = float(np.exp(rng.uniform(np.log(prior.p_min), np.log(prior.p_max))))
         e, ph = rng.uniform(0, prior.e_max), rng.uniform()
-        ti = rng.normal(0, prior.ti_sd, 4)
+        ti = IO.prior_draws(rng, prior, 1)[0]
         ds = rng.normal(0, 1, ns) * np.asarray(d.sd_own) * 3.0  # any ds: the posterior is flat in it
         a, inc, omega, node = (float(v) for v in O.elements_from_thiele_innes(*ti))
         truth = {"period": p, "ecc": e, "inc": inc, "omega": omega, "node": node, "a": a,
@@ -236,7 +319,7 @@ def _sbc_ranks(d, prior, n_sims, seed, nuts):
         dr = IO.sample(d._replace(y=y), prior, seed=seed + k, **nuts)
         thin = slice(None, None, max(1, len(dr["period"]) // 99))
         ranks.append([int(np.sum(dr[nm][thin][:99] < truth[nm])) for nm in names])
-        print(f"SBC simulation {k}: {len(dr['modes'])} modes, ranks {ranks[-1]}", flush=True)
+        print(f"SBC simulation {k}: {len(dr['modes'])} modes, ESS {dr['ess']:.0f}, ranks {ranks[-1]}", flush=True)
     return np.asarray(ranks), names
 
 
@@ -257,7 +340,8 @@ def test_orbit_sbc():
     g = S.orbit_geometry(simulate(card, seed=11), card)[0]
     d = S.orbit_data(g)
     thr = S.threshold(d, 0.3)
-    prior = IO.OrbitPrior(p_min=0.15, p_max=0.6, ti_sd=5.0 * thr)
+    # isotropic orientation, a uniform in [1, 5] x the threshold (the proposal's ti_sd ~ a_max)
+    prior = IO.OrbitPrior(p_min=0.15, p_max=0.6, ti_sd=5.0 * thr, a_min=thr, a_max=5.0 * thr)
     n_sims = int(os.environ.get("ORBIT_SBC_SIMS", "30"))
     ranks, names = _sbc_ranks(d, prior, n_sims, seed=7, nuts={"num_warmup": 150, "num_samples": 200,
                                                              "num_chains": 1})
@@ -299,7 +383,7 @@ def _recovery(seeds):
     orbit = {"a_uas": 10.0 * thr, "period_d": 0.3, "ecc": 0.3, "inc_deg": 50.0, "omega_deg": 50.0,
              "node_deg": 110.0, "tperi_d": 0.1}
     card = cards.override(base, {"targets": {"orbit": orbit}})
-    prior = IO.OrbitPrior(p_min=0.05, p_max=1.5, ti_sd=10.0 * thr * C.UAS2RAD)
+    prior = IO.OrbitPrior(p_min=0.05, p_max=1.5, ti_sd=10.0 * thr * C.UAS2RAD)  # isotropic, a in [0, 20 thr]
     ok, top, mass = [], [], []
     for seed in seeds:
         sim = simulate(card, seed=seed)
@@ -313,7 +397,7 @@ def _recovery(seeds):
             print(f"seed {seed} target {g.source_id}: threshold {thr:.0f} uas, a = {orbit['a_uas']:.0f} uas, "
                   f"{rec['n_modes']} modes (grid mass outside {dr['mass_outside']:.3f}), the truth's mode "
                   f"{rec['mode']} of mass {rec['mode_weight']:.3f} (top: {rec['top']}), {dr['divergences']} "
-                  f"divergences, r_hat {dr['r_hat']:.3f}, mixture period z {rec['z']['period']:+.1f}; in the mode: " + " ".join(f"{k} {v:+.2f}" for k, v in z.items()),
+                  f"divergences, r_hat {dr['r_hat']:.3f}, ESS {dr['ess']:.0f}, mixture period z {rec['z']['period']:+.1f}; in the mode: " + " ".join(f"{k} {v:+.2f}" for k, v in z.items()),
                   flush=True)
     return ok, top, mass
 

@@ -23,13 +23,28 @@ Parameters and priors (stated; :class:`OrbitPrior`):
 * ``ecc`` uniform in ``[0, e_max]``;
 * the periastron phase ``tperi / period`` uniform in ``[0, 1)`` (as the angle of a
   standard-normal 2-vector, so that the sampler sees no edge);
-* the Thiele-Innes constants ``A, B, F, G`` iid ``N(0, ti_sd^2)``;
+* the orientation isotropic (``cos i`` uniform in [-1, 1], ``omega`` and ``node``
+  uniform) and the semi-major axis ``a`` uniform in ``[a_min, a_max]``
+  (``isotropic=True``, the default); or (``isotropic=False``) the
+  Thiele-Innes constants ``A, B, F, G`` iid ``N(0, ti_sd^2)``;
 * ``ds`` iid ``N(0, (s_scale sd_own)^2)`` per parameter (``s_scale = 1000``: flat
   against the data).
 
-The model is linear in ``beta = (ds, A, B, F, G)`` given ``(period, ecc, tperi)``:
-``beta`` is marginalised analytically, NUTS samples the three non-linear parameters,
-and each draw's ``beta`` is then drawn from its exact Gaussian conditional.
+The model is linear in ``beta = (ds, A, B, F, G)`` given ``(period, ecc, tperi)`` when the
+Thiele-Innes constants have the Gaussian prior: ``beta`` is marginalised analytically,
+NUTS samples the three non-linear parameters, and each draw's ``beta`` is then drawn
+from its exact Gaussian conditional.  The Gaussian prior is not isotropic: with
+``dA dB dF dG = a^3 (1 - cos^2 i) da dcos(i) domega dnode`` it implies
+``p(a, cos i) ~ a^3 (1 - cos^2 i) exp(-a^2 (1 + cos^2 i) / (2 ti_sd^2))``, i.e.
+``p(cos i) ~ (1 - cos^2 i) / (1 + cos^2 i)^2`` (edge-on orbits 3.4x as probable as
+``i = 50 deg``) and ``a`` pushed up by ``a^3``: where the data leave the orbit's
+across-scan part loose, the posterior of ``inc`` and ``a`` came out high (+1.6 and
++1.1 sd at 10x the detection threshold).  The isotropic prior is reached from the
+Gaussian one by exact importance weights on the joint draws (:func:`log_weight`,
+``PER_DRAW`` Thiele-Innes draws per NUTS draw): each window's draws are resampled by
+weight and its evidence multiplied by the mean weight; the weights' effective sample
+size is reported (``modes[j]["ess"]``).  ``ti_sd`` is then the proposal's scale (about
+``a_max``: the weights grow as ``exp(a^2 / ti_sd^2)``).
 
 Period aliases (:func:`sample`): over a day the transits are clustered by the 6 h spin
 and the period posterior has aliases of comparable mass, which a single chain does not
@@ -56,6 +71,8 @@ import numpyro
 import numpyro.distributions as dist
 from numpyro.infer import MCMC, NUTS
 
+from diffastro_bayes import errors
+from diffastro_bayes.physics import constants as C
 from diffastro_bayes.physics import orbit as O
 
 logger = logging.getLogger(__name__)
@@ -77,9 +94,49 @@ class OrbitData(NamedTuple):
 class OrbitPrior(NamedTuple):
     p_min: float  # [d]
     p_max: float  # [d]
-    ti_sd: float  # [rad] sd of each Thiele-Innes constant
+    ti_sd: float  # [rad] sd of each Thiele-Innes constant (isotropic: of the proposal)
     e_max: float = 0.9
     s_scale: float = 1000.0
+    isotropic: bool = True  # False: A, B, F, G iid N(0, ti_sd^2) (not isotropic; a bool: the sampler traces it)
+    a_min: float = 0.0  # [rad] isotropic: a uniform in [a_min, a_max]
+    a_max: float = 0.0  # [rad] 0: 2 ti_sd
+
+
+
+def a_range(prior: OrbitPrior) -> tuple[float, float]:
+    """The isotropic prior's range of ``a`` [rad] (``a_max = 0``: ``2 ti_sd``)."""
+    return float(prior.a_min), float(prior.a_max if prior.a_max > 0 else 2.0 * prior.ti_sd)
+
+
+def log_weight(A, B, F, G, prior: OrbitPrior) -> np.ndarray:
+    """log of (the prior's density / the Gaussian prior's) at Thiele-Innes constants (numpy).
+
+    Isotropic: ``p(A, B, F, G) = p(a) / (4 pi^2 a^3 (1 - cos^2 i))`` (the volume element
+    above; ``(omega, node)`` and ``(omega + pi, node + pi)`` give the same constants), so
+    ``log w = log p(a) - 3 log a - log(1 - cos^2 i) + (A^2 + B^2 + F^2 + G^2) / (2 ti_sd^2)
+    + 4 log ti_sd``, ``-inf`` outside ``[a_min, a_max]``; 0 for the Gaussian prior."""
+    A, B, F, G = (np.asarray(x, dtype=float) for x in (A, B, F, G))
+    if not prior.isotropic:
+        return np.zeros(np.broadcast(A, B, F, G).shape)
+    lo, hi = a_range(prior)
+    u = 0.5 * (A**2 + B**2 + F**2 + G**2)
+    v = A * G - B * F  # a^2 cos i
+    a2 = u + np.sqrt(np.maximum(u**2 - v**2, 0.0))
+    sin2 = np.maximum(1.0 - (v / np.maximum(a2, 1e-300)) ** 2, 1e-300)
+    a = np.sqrt(a2)
+    out = (-np.log(hi - lo) - 1.5 * np.log(np.maximum(a2, 1e-300)) - np.log(sin2) + u / prior.ti_sd**2
+           + 4.0 * np.log(prior.ti_sd))
+    return np.where((a >= lo) & (a <= hi), out, -np.inf)
+
+
+def prior_draws(rng: np.random.Generator, prior: OrbitPrior, n: int) -> np.ndarray:
+    """``n`` draws (n, 4) of ``(A, B, F, G)`` from the prior (the SBC's generator)."""
+    if not prior.isotropic:
+        return rng.normal(0.0, prior.ti_sd, (n, 4))
+    lo, hi = a_range(prior)
+    a, ci = rng.uniform(lo, hi, n), rng.uniform(-1.0, 1.0, n)
+    w, nd = rng.uniform(0, 2 * np.pi, n), rng.uniform(0, 2 * np.pi, n)
+    return np.stack([np.asarray(x) for x in O.thiele_innes(a, np.arccos(ci), w, nd)], 1)
 
 
 def make_data(r, Js, Jg, t, sky, cov_g, s_hat, frame: bool = True) -> OrbitData:
@@ -233,12 +290,17 @@ def _grid_logml(d, prior, q):
     return jax.vmap(lambda x: conditional(d, prior, jnp.exp(x[0]), x[1], jnp.exp(x[0]) * x[2])[0])(q)
 
 
-@functools.partial(jax.jit, static_argnames=("prior",))
-def _beta_draws(key, d, prior, period, ecc, tperi):
+PER_DRAW = 8
+"""Thiele-Innes draws per NUTS draw (isotropic prior: the importance weights' pool)."""
+
+
+@functools.partial(jax.jit, static_argnames=("prior", "per_draw"))
+def _beta_draws(key, d, prior, period, ecc, tperi, per_draw=1):
+    """(draws, per_draw, ns + 4) draws of ``beta`` from its exact conditional per NUTS draw."""
     def one(k, p, e, tp):
         _, mean, Lq = conditional(d, prior, p, e, tp)
-        xi = jax.random.normal(k, mean.shape)
-        return mean + jax.scipy.linalg.solve_triangular(Lq.T, xi, lower=False)
+        xi = jax.random.normal(k, (per_draw, mean.shape[0]))
+        return mean + jax.scipy.linalg.solve_triangular(Lq.T, xi.T, lower=False).T
 
     keys = jax.random.split(key, period.shape[0])
     return jax.vmap(one)(keys, period, ecc, tperi)
@@ -341,8 +403,9 @@ def sample(d: OrbitData, prior: OrbitPrior, *, seed: int = 0, num_warmup: int = 
     (``physics.orbit.ELEMENT_UNITS``), ``A, B, F, G``, ``s`` (draws, ns) (the target's
     reference-epoch position and proper motion) and ``mode`` (each draw's window), plus
     ``modes`` (per window: ``lo, hi`` [log d], ``weight``, ``log_evidence``, ``r_hat``,
-    ``draws``: that window's own draws, a dict as above), ``mass_outside``, ``divergences``, ``r_hat`` (max
-    over windows of weight > 1 %, of log_period and ecc), ``mean_steps``."""
+    ``draws``: that window's own draws, a dict as above; ``ess``: the isotropic prior's
+    importance weights' effective sample size), ``mass_outside``, ``divergences``, ``r_hat`` (max
+    over windows of weight > 1 %, of log_period and ecc), ``ess`` (min over those windows), ``mean_steps``."""
     n_rows = int(d.y.shape[0])
     real_t = np.asarray(d.t)
     d = pad(d, -(-n_rows // ROW_BUCKET) * ROW_BUCKET)
@@ -374,9 +437,15 @@ def sample(d: OrbitData, prior: OrbitPrior, *, seed: int = 0, num_warmup: int = 
         steps.append(float(np.mean(np.asarray(ex["num_steps"]))))
         phase = np.arctan2(np.asarray(s["phase_vec"][:, 1]), np.asarray(s["phase_vec"][:, 0]))
         log_z = bridge_log_evidence(d, prior, s["log_period"], s["ecc"], phase, lo, hi, seed=seed + j)
-        modes.append({"lo": lo, "hi": hi, "log_evidence": log_z, "r_hat": r_hat,
-                      "draws": _elements(d, prior, k_beta, s, n_rows)})
+        draws, log_mean_w, ess = _weighted(_elements(d, prior, k_beta, s, n_rows), prior,
+                                           np.random.default_rng([seed, j]), len(s["period"]))
+        modes.append({"lo": lo, "hi": hi, "log_evidence": log_z + log_mean_w, "r_hat": r_hat, "ess": ess,
+                      "draws": draws})
     log_z = np.array([m["log_evidence"] for m in modes])
+    if not np.any(np.isfinite(log_z)):
+        raise errors.DiffastroError(f"orbit posterior: no draw has a semi-major axis inside the prior's range "
+                                    f"{a_range(prior)[0] / C.UAS2RAD:.0f} .. "
+                                    f"{a_range(prior)[1] / C.UAS2RAD:.0f} uas (a_min, a_max)")
     weight = np.exp(log_z - np.logaddexp.reduce(log_z))
     n_total = num_chains * num_samples
     counts = _counts(weight, n_total)
@@ -393,7 +462,29 @@ def sample(d: OrbitData, prior: OrbitPrior, *, seed: int = 0, num_warmup: int = 
     out["divergences"] = n_div
     out["r_hat"] = max([m["r_hat"] for m in modes if m["weight"] > 0.01] or [float("nan")])
     out["mean_steps"] = float(np.mean(steps))
+    out["ess"] = min([m["ess"] for m in modes if m["weight"] > 0.01] or [float("nan")])
+    if prior.isotropic and out["ess"] < 0.1 * n_total:
+        logger.warning("orbit posterior: the isotropic prior's importance weights leave an effective sample "
+                       "size of %.0f of %d draws in a window (a posterior reaching a = 0 or a_max?)",
+                       out["ess"], n_total)
     return out
+
+
+def _weighted(draws: dict, prior: OrbitPrior, rng, n: int) -> tuple[dict, float, float]:
+    """A window's draws under the stated prior: ``n`` draws resampled in proportion to
+    :func:`log_weight` (isotropic), the log of the mean weight (the factor on the
+    window's evidence) and the weights' effective sample size; unchanged for the Gaussian prior."""
+    m = len(draws["period"])
+    if not prior.isotropic:
+        return draws, 0.0, float(m)
+    lw = log_weight(draws["A"], draws["B"], draws["F"], draws["G"], prior)
+    top = np.max(lw)
+    if not np.isfinite(top):
+        return draws, -np.inf, 0.0
+    w = np.exp(lw - top)
+    idx = rng.choice(m, size=n, replace=True, p=w / w.sum())
+    return ({k: v[idx] for k, v in draws.items()}, float(top + np.log(np.mean(w))),
+            float(w.sum() ** 2 / np.sum(w**2)))
 
 
 def _counts(weight, n):
@@ -405,13 +496,17 @@ def _counts(weight, n):
 
 
 def _elements(d, prior, key, s, n_rows):
-    """Each NUTS draw's linear parameters (exact conditional) and orbital elements."""
-    beta = _beta_draws(key, d, prior, s["period"], s["ecc"], s["tperi"])
+    """Each NUTS draw's linear parameters (exact conditional; ``PER_DRAW`` of them per
+    NUTS draw for the isotropic prior's weights) and orbital elements."""
+    k = 1 if not prior.isotropic else PER_DRAW
+    beta = np.asarray(_beta_draws(key, d, prior, s["period"], s["ecc"], s["tperi"], per_draw=k))
+    beta = beta.reshape(-1, beta.shape[-1])
+    rep = {q: np.repeat(np.asarray(s[q]), k) for q in ("period", "ecc", "tperi")}
     ns = d.Ms.shape[1]
     A, B, F, G = (beta[:, ns + i] for i in range(4))
     a, inc, omega, node = O.elements_from_thiele_innes(A, B, F, G)
-    named = {"period": s["period"], "ecc": s["ecc"], "inc": inc, "omega": omega, "node": node, "tperi": s["tperi"],
-             "a": a, "A": A, "B": B, "F": F, "G": G}
+    named = {"period": rep["period"], "ecc": rep["ecc"], "inc": inc, "omega": omega, "node": node,
+             "tperi": rep["tperi"], "a": a, "A": A, "B": B, "F": F, "G": G}
     out = {k: np.asarray(v) for k, v in named.items()}
     out["s"] = np.asarray(d.s_hat[None] + beta[:, :ns])
     return out

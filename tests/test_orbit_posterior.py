@@ -367,14 +367,18 @@ def test_orbit_recovered_at_ten_times_threshold():
     orbits").  The period posterior has aliases (8 transits clustered by the 6 h spin):
     "within 3 sd" is judged in the mode that holds the true period
     (``orbit_study.recovery``), and that mode's posterior mass is printed."""
-    ok, top, mass = _recovery(range(2))
+    ok, top, mass, recs = _recovery(range(2))
     print(f"orbit recovered within 3 sd (in the truth's mode): {sum(ok)} of {len(ok)}; the truth's mode the top "
           f"mode in {sum(top)}; its mass: median {np.median(mass):.3f}, min {np.min(mass):.3f}")
+    for key in ("z_mode", "q_mode"):
+        zs = [r[key] for r in recs if r[key] is not None]
+        print(f"mean {key} per element over {len(zs)}:", {k: round(float(np.mean([z[k] for z in zs])), 2) for k in zs[0]})
     assert sum(ok) >= 18
 
 
 def _recovery(seeds):
-    """The cases of the test above for ``seeds``: (recovered, truth's mode on top, its mass) lists."""
+    """The cases of the test above for ``seeds``: (recovered, truth's mode on top, its mass,
+    ``orbit_study.recovery``'s dict) lists."""
     from diffastro_bayes.simulate.forward import simulate
 
     base = _card(size={}, gmag=15.0, orbit={**ORBIT, "a_uas": 0.0}, n=10)
@@ -384,7 +388,7 @@ def _recovery(seeds):
              "node_deg": 110.0, "tperi_d": 0.1}
     card = cards.override(base, {"targets": {"orbit": orbit}})
     prior = IO.OrbitPrior(p_min=0.05, p_max=1.5, ti_sd=10.0 * thr * C.UAS2RAD)  # isotropic, a in [0, 20 thr]
-    ok, top, mass = [], [], []
+    ok, top, mass, recs = [], [], [], []
     for seed in seeds:
         sim = simulate(card, seed=seed)
         for g in S.orbit_geometry(sim, card):
@@ -393,13 +397,15 @@ def _recovery(seeds):
             ok.append(rec["recovered"])
             top.append(rec["top"])
             mass.append(rec["mode_weight"])
+            recs.append(rec)
             z = rec["z_mode"] or rec["z"]
             print(f"seed {seed} target {g.source_id}: threshold {thr:.0f} uas, a = {orbit['a_uas']:.0f} uas, "
                   f"{rec['n_modes']} modes (grid mass outside {dr['mass_outside']:.3f}), the truth's mode "
                   f"{rec['mode']} of mass {rec['mode_weight']:.3f} (top: {rec['top']}), {dr['divergences']} "
-                  f"divergences, r_hat {dr['r_hat']:.3f}, ESS {dr['ess']:.0f}, mixture period z {rec['z']['period']:+.1f}; in the mode: " + " ".join(f"{k} {v:+.2f}" for k, v in z.items()),
+                  f"divergences, r_hat {dr['r_hat']:.3f}, ESS {dr['ess']:.0f}, mixture period z {rec['z']['period']:+.1f}; in the mode: " + " ".join(f"{k} {v:+.2f}" for k, v in z.items())
+                  + "; quantile z: " + " ".join(f"{k} {v:+.2f}" for k, v in (rec["q_mode"] or {}).items()),
                   flush=True)
-    return ok, top, mass
+    return ok, top, mass, recs
 
 
 def test_orbit_report_refuses_bad_input_in_one_line(tmp_path, capsys):

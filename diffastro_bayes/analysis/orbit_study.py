@@ -127,8 +127,16 @@ def threshold(d: _orbit.OrbitData, period: float, ecc: float = 0.0, n_orient: in
     inc = np.arccos(rng.uniform(-1, 1, n_orient))
     omega, node, phase = (rng.uniform(0, 2 * np.pi, n_orient), rng.uniform(0, np.pi, n_orient),
                           rng.uniform(0, 1, n_orient))
-    Ms = d.Ms
-    Qs, _ = jnp.linalg.qr(Ms)
+    d = _orbit.pad(d, -(-d.y.shape[0] // _orbit.ROW_BUCKET) * _orbit.ROW_BUCKET)  # zero rows: the same sd
+    vals = _threshold_values(d, period, ecc, k_sigma, *(jnp.asarray(a) for a in (inc, omega, node, phase)))
+    return float(np.median(np.asarray(vals)))
+
+
+@jax.jit
+def _threshold_values(d, period, ecc, k_sigma, inc, omega, node, phase):
+    """``k_sigma`` x the amplitude's sd per orientation (one compilation per data shape:
+    a closure jitted per call compiled again for every target)."""
+    Qs, _ = jnp.linalg.qr(d.Ms)
 
     def one(i, w, n, ph):
         cols = _orbit.orbit_columns(d, period, ecc, ph * period)
@@ -136,8 +144,7 @@ def threshold(d: _orbit.OrbitData, period: float, ecc: float = 0.0, n_orient: in
         u_perp = u - Qs @ (Qs.T @ u)
         return k_sigma / jnp.sqrt(u_perp @ u_perp)
 
-    vals = jax.jit(jax.vmap(one))(*(jnp.asarray(a) for a in (inc, omega, node, phase)))
-    return float(np.median(np.asarray(vals)))
+    return jax.vmap(one)(inc, omega, node, phase)
 
 
 def posterior(g: TargetGeometry, prior: _orbit.OrbitPrior, **kw) -> dict:
@@ -145,10 +152,13 @@ def posterior(g: TargetGeometry, prior: _orbit.OrbitPrior, **kw) -> dict:
     return _orbit.sample(orbit_data(g), prior, **kw)
 
 
-def element_z(draws: dict, truth: dict) -> dict:
+def element_z(draws: dict, truth: dict, quantile: bool = False) -> dict:
     """(posterior mean - truth) / posterior sd of each element: angles and the periastron
     time compared on the circle (the difference wrapped about the truth; the draws'
-    (omega, node) twin nearest the true node)."""
+    (omega, node) twin nearest the true node).  ``quantile``: instead the normal quantile
+    of the posterior mass above the truth, ``Phi^-1(P(x > truth))`` (the same for a
+    Gaussian posterior; for a skewed or two-peaked one, e.g. inc between an orbit and its
+    mirror, the mean and sd misstate where the truth lies; clipped to +-4)."""
     node = draws["node"].copy()
     omega = draws["omega"].copy()
     twin = np.abs(_wrap(node - truth["node"], 2 * np.pi)) > 0.5 * np.pi
@@ -158,6 +168,11 @@ def element_z(draws: dict, truth: dict) -> dict:
             "inc": draws["inc"] - truth["inc"], "a": draws["a"] - truth["a"],
             "omega": _wrap(omega - truth["omega"], 2 * np.pi), "node": _wrap(node - truth["node"], 2 * np.pi),
             "tperi": _wrap(draws["tperi"] - truth["tperi"], draws["period"])}
+    if quantile:
+        from scipy.special import ndtri
+
+        n = len(draws["period"])
+        return {k: float(np.clip(ndtri((np.sum(v > 0) + 0.5) / (n + 1)), -4, 4)) for k, v in diff.items()}
     return {k: float(np.mean(v) / max(np.std(v), 1e-300)) for k, v in diff.items()}
 
 
@@ -168,13 +183,16 @@ def recovery(draws: dict, truth: dict, k_sigma: float = 3.0) -> dict:
     judged in the mode (period window) that holds the true period, with that mode's
     posterior mass reported; a truth outside every sampled window is not recovered.
     ``z``: the mixture's z-scores, ``z_mode``: those of the truth's mode (None: outside),
+    ``q_mode``: its quantile z-scores (``element_z(..., quantile=True)``; reported, not judged),
     ``mode_weight``: its mass, ``top``: whether it is the mode of most mass."""
     lp = np.log(truth["period"])
     modes = draws["modes"]
     j = next((i for i, m in enumerate(modes) if m["lo"] <= lp <= m["hi"]), None)
     z_mode = None if j is None else element_z(modes[j]["draws"], truth)
+    q_mode = None if j is None else element_z(modes[j]["draws"], truth, quantile=True)
     w = 0.0 if j is None else modes[j]["weight"]
-    return {"z": element_z(draws, truth), "z_mode": z_mode, "mode": j, "mode_weight": w, "n_modes": len(modes),
+    return {"z": element_z(draws, truth), "z_mode": z_mode, "q_mode": q_mode, "mode": j, "mode_weight": w,
+            "n_modes": len(modes),
             "top": j is not None and w == max(m["weight"] for m in modes),
             "recovered": z_mode is not None and all(abs(v) < k_sigma for v in z_mode.values())}
 

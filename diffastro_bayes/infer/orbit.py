@@ -232,7 +232,14 @@ def period_profile(d: OrbitData, prior: OrbitPrior, freq: np.ndarray):
     ph = np.arange(GRID_PHASES) / GRID_PHASES
     ep = np.stack(np.meshgrid(eccs, ph, indexing="ij"), -1).reshape(-1, 2)
     q = np.concatenate([np.repeat(-np.log(freq), len(ep))[:, None], np.tile(ep, (len(freq), 1))], 1)
-    return np.asarray(_grid_logml(d, prior, jnp.asarray(q))).reshape(len(freq), len(ep)), ep
+    n = len(q)
+    q = np.concatenate([q, np.repeat(q[-1:], -n % GRID_BUCKET, 0)])  # one shape for nearby grid sizes
+    return np.asarray(_grid_logml(d, prior, jnp.asarray(q)))[:n].reshape(len(freq), len(ep)), ep
+
+
+GRID_BUCKET = 4096
+"""The scan's points are padded up to a multiple of this: the grid's size follows each
+target's baseline, and every new size compiled the vmapped likelihood again."""
 
 
 def period_windows(freq: np.ndarray, logml: np.ndarray, max_modes: int = 8, coverage: float = 0.99,

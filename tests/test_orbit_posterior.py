@@ -163,46 +163,48 @@ def test_thiele_innes_volume_element_and_the_priors_it_implies():
         assert np.all(np.abs(p - 0.1) < 4 * np.sqrt(0.09 / len(x))), p
 
 
-def test_isotropic_prior_removes_the_inclination_and_a_bias():
-    """A fixed orbit like the done-when's (i = 50, omega = 50, node = 110 deg, e = 0.3,
-    P = 0.3 d) of amplitude 10 on the synthetic target (AL sigma 1, AC 8x: the orbit's
-    across-scan part is loose), 60 noise realisations, at the true (P, e, tperi) (the
-    conditional of ``infer.orbit.conditional``, 2000 draws of the Thiele-Innes constants,
-    weighted by ``log_weight``): the mean z of inc and a over the realisations within
-    +-0.45 with the isotropic prior (a fixed truth need not give 0: +0.15 for both over 200
-    realisations, and 0.6 / sqrt(60) = 0.08 is the sampling sd of the mean: 0.15 + 4 x 0.075);
-    with the Gaussian Thiele-Innes prior it is > +0.5 (+1.05 and +0.67 over 200; the bias
-    of the 10x-threshold recovery)."""
+def test_orbit_z_scores_calibrated_over_the_isotropic_prior():
+    """Truths drawn from the stated prior (isotropic orientation, a uniform in [0, 20]:
+    ``infer.orbit.prior_draws``) on the synthetic target (AL sigma 1, AC 8x: the orbit's
+    across-scan part is loose), at the true (P, e, tperi) (the Gaussian conditional of
+    ``infer.orbit.conditional``, 1000 draws, weighted by ``log_weight``), 150 cases: the
+    z-scores of inc and a have mean within +-0.3 and sd 0.8 .. 1.2 (sampling sd 0.08 and
+    0.06; -0.1 and 1.0 seen).  Without the weights (the Gaussian Thiele-Innes prior, which
+    was the posterior's prior before) they fail: inc's z sd ~2.4 or a's mean z ~ +0.8.
+    A fixed truth need not give mean z 0: at i = 50 deg with this loose AC the isotropic
+    posterior gives +0.2 .. +0.4 (the Gaussian prior +0.7 .. +1.4)."""
     import jax
     import jax.numpy as jnp
 
     P, e, tp = 0.3, 0.3, 0.1
-    truth = {"a": 10.0, "inc": np.radians(50.0)}
     d0 = _synthetic(amp=0.0, seed=0, period=P, ecc=e)
     cols = np.asarray(IO.orbit_columns(d0, P, e, tp))
-    ti = np.asarray(O.thiele_innes(truth["a"], truth["inc"], np.radians(50.0), np.radians(110.0)))
     rng = np.random.default_rng(11)
     ns = d0.Ms.shape[1]
-    z = {o: {"a": [], "inc": []} for o in ("isotropic", "gaussian")}
-    priors = {o: IO.OrbitPrior(p_min=0.05, p_max=1.5, ti_sd=truth["a"], isotropic=o == "isotropic") for o in z}
+    priors = {o: IO.OrbitPrior(p_min=0.05, p_max=1.5, ti_sd=10.0, isotropic=o == "isotropic")
+              for o in ("isotropic", "gaussian")}
+    z = {o: {"a": [], "inc": []} for o in priors}
     cond = jax.jit(IO.conditional, static_argnames=("prior",))  # the same Gaussian conditional for both priors
-    for _ in range(60):
+    for ti in IO.prior_draws(rng, priors["isotropic"], 150):
+        u = 0.5 * np.sum(ti**2)
+        truth = {"a": np.sqrt(u + np.sqrt(u**2 - (ti[0] * ti[3] - ti[1] * ti[2]) ** 2))}
+        truth["inc"] = np.arccos((ti[0] * ti[3] - ti[1] * ti[2]) / truth["a"] ** 2)
         d = d0._replace(y=jnp.asarray(cols @ ti + rng.normal(size=len(d0.y))))
         _, mean, Lq = (np.asarray(v) for v in cond(d, priors["gaussian"], P, e, tp))
-        beta = mean + np.linalg.solve(Lq.T, rng.normal(size=(len(mean), 2000))).T
-        u = 0.5 * np.sum(beta[:, ns:] ** 2, 1)  # elements in numpy (the inverse of thiele_innes, as in physics/orbit.py)
-        v = beta[:, ns] * beta[:, ns + 3] - beta[:, ns + 1] * beta[:, ns + 2]
+        beta = mean + np.linalg.solve(Lq.T, rng.normal(size=(len(mean), 1000))).T
+        A, B, F, G = beta[:, ns:].T  # elements in numpy (the inverse of thiele_innes, as in physics/orbit.py)
+        u, v = 0.5 * (A**2 + B**2 + F**2 + G**2), A * G - B * F
         a = np.sqrt(u + np.sqrt(np.maximum(u**2 - v**2, 0)))
         el = {"a": a, "inc": np.arccos(np.clip(v / a**2, -1, 1))}
         for o, prior in priors.items():
-            w = np.exp(IO.log_weight(*beta[:, ns:].T, prior))
+            w = np.exp(IO.log_weight(A, B, F, G, prior))
             for k in ("a", "inc"):
                 m = np.sum(w * el[k]) / w.sum()
                 z[o][k].append((m - truth[k]) / np.sqrt(np.sum(w * (el[k] - m) ** 2) / w.sum()))
-    mean_z = {o: {k: float(np.mean(v)) for k, v in zo.items()} for o, zo in z.items()}
-    print("mean z over 60 realisations:", mean_z)
-    assert all(abs(v) < 0.45 for v in mean_z["isotropic"].values()), mean_z
-    assert all(v > 0.5 for v in mean_z["gaussian"].values()), mean_z
+    stats = {o: {k: (round(float(np.mean(v)), 2), round(float(np.std(v)), 2)) for k, v in zo.items()} for o, zo in z.items()}
+    print("z (mean, sd) over 150 truths from the isotropic prior:", stats)
+    assert all(abs(m) < 0.3 and 0.8 < sd < 1.2 for m, sd in stats["isotropic"].values()), stats
+    assert not all(abs(m) < 0.3 and 0.8 < sd < 1.2 for m, sd in stats["gaussian"].values()), stats
 
 
 def _dense_log_mass(d, prior, windows, n_lp=300, n_e=12, n_ph=12):

@@ -69,7 +69,7 @@ import jax.numpy as jnp
 import numpy as np
 import numpyro
 import numpyro.distributions as dist
-from numpyro.infer import MCMC, NUTS
+from numpyro.infer import NUTS
 
 from diffastro_bayes import errors
 from diffastro_bayes.physics import constants as C
@@ -378,13 +378,28 @@ def bridge_log_evidence(d: OrbitData, prior: OrbitPrior, log_period, ecc, phase,
     return float(log_r + shift)
 
 
-@functools.lru_cache(maxsize=8)
-def _mcmc(num_warmup, num_samples, num_chains, max_tree_depth, target_accept):
-    """One MCMC object per sampler setting: with ``jit_model_args`` the data, the prior
-    and the window are arguments of the jitted sampler, which compiles once per data shape."""
+@functools.partial(jax.jit, static_argnames=("num_warmup", "num_samples", "max_tree_depth", "target_accept"))
+def _nuts_chain(key, d, prior, lo, hi, init, *, num_warmup, num_samples, max_tree_depth, target_accept):
+    """One NUTS chain (warm-up and draws) of the window ``[lo, hi]``: the NUTS kernel's
+    ``init`` and ``sample`` in a ``lax.scan`` under one module-level ``jit``, so that the
+    data, the prior, the window and the start are arguments and the program is compiled
+    once per data shape and sampler setting.  (numpyro's ``MCMC.run`` wraps its loop body
+    in a new ``jax.jit`` object on every run, a static argument that never compares equal:
+    it traced and loaded its loop again for every chain of every window, ~40 MB of
+    compiled code each, which is what grew by ~190 MB per target and ended in an LLVM
+    out-of-memory abort.)  Returns the constrained draws (with the deterministic sites),
+    ``diverging`` and ``num_steps`` of the ``num_samples`` draws after warm-up."""
     kernel = NUTS(model, target_accept_prob=target_accept, max_tree_depth=max_tree_depth)
-    return MCMC(kernel, num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains,
-                chain_method="sequential", progress_bar=False, jit_model_args=True)
+    args = (d, prior, lo, hi)
+    state = kernel.init(key, num_warmup, init_params=init, model_args=args)
+
+    def step(st, _):
+        st = kernel.sample(st, args, {})
+        return st, (st.z, st.diverging, st.num_steps)
+
+    _, (z, div, n_steps) = jax.lax.scan(step, state, None, length=num_warmup + num_samples)
+    z = jax.tree.map(lambda x: x[num_warmup:], z)
+    return jax.vmap(kernel.postprocess_fn(args, {}))(z), div[num_warmup:], n_steps[num_warmup:]
 
 
 ROW_BUCKET = 64
@@ -419,7 +434,6 @@ def sample(d: OrbitData, prior: OrbitPrior, *, seed: int = 0, num_warmup: int = 
     freq = period_grid(d, prior, float(real_t.max() - real_t.min()))
     logml, ep = period_profile(d, prior, freq)
     windows, outside = period_windows(freq, logml, max_modes=max_modes, coverage=coverage)
-    mcmc = _mcmc(num_warmup, num_samples, num_chains, max_tree_depth, 0.9)
     key = jax.random.PRNGKey(seed)
     modes, n_div, steps = [], 0, []
     from numpyro.diagnostics import split_gelman_rubin
@@ -429,19 +443,18 @@ def sample(d: OrbitData, prior: OrbitPrior, *, seed: int = 0, num_warmup: int = 
     for j, (lo, hi) in enumerate(windows):
         key, k_run, k_beta = jax.random.split(key, 3)
         start = window_start(freq, logml, ep, lo, hi, prior.e_max)
-        init = start  # numpyro: a leading chain axis only for several chains
-        if num_chains > 1:  # a small spread, so that r_hat means something
-            init = {k: np.broadcast_to(v, (num_chains, *np.shape(v))).copy() for k, v in start.items()}
-            init["phase_vec"] = init["phase_vec"] * (1 + 0.01 * np.arange(num_chains))[:, None]
-        mcmc.run(k_run, d, prior, jnp.asarray(lo), jnp.asarray(hi), init_params=init,
-                 extra_fields=("diverging", "num_steps"))
-        s = mcmc.get_samples()
-        grouped = mcmc.get_samples(group_by_chain=True)
-        r_hat = max(float(np.max(np.asarray(split_gelman_rubin(np.asarray(grouped[k])))))
+        chains = []
+        for c, k_chain in enumerate(jax.random.split(k_run, num_chains)):
+            init = dict(start)
+            init["phase_vec"] = init["phase_vec"] * (1 + 0.01 * c)  # a small spread, so that r_hat means something
+            chains.append(_nuts_chain(k_chain, d, prior, jnp.asarray(lo), jnp.asarray(hi), init, num_warmup=num_warmup,
+                                      num_samples=num_samples, max_tree_depth=max_tree_depth, target_accept=0.9))
+        grouped = {k: np.stack([np.asarray(ch[0][k]) for ch in chains]) for k in chains[0][0]}
+        s = {k: v.reshape(-1, *v.shape[2:]) for k, v in grouped.items()}
+        r_hat = max(float(np.max(np.asarray(split_gelman_rubin(grouped[k]))))
                     for k in ("log_period", "ecc"))  # split r_hat: also for one chain
-        ex = mcmc.get_extra_fields()
-        n_div += int(np.sum(np.asarray(ex["diverging"])))
-        steps.append(float(np.mean(np.asarray(ex["num_steps"]))))
+        n_div += int(sum(np.sum(np.asarray(ch[1])) for ch in chains))
+        steps.append(float(np.mean([np.mean(np.asarray(ch[2])) for ch in chains])))
         phase = np.arctan2(np.asarray(s["phase_vec"][:, 1]), np.asarray(s["phase_vec"][:, 0]))
         log_z = bridge_log_evidence(d, prior, s["log_period"], s["ecc"], phase, lo, hi, seed=seed + j)
         draws, log_mean_w, ess = _weighted(_elements(d, prior, k_beta, s, n_rows), prior,

@@ -297,7 +297,7 @@ def _grid_logml(d, prior, q):
     return jax.vmap(lambda x: conditional(d, prior, jnp.exp(x[0]), x[1], jnp.exp(x[0]) * x[2])[0])(q)
 
 
-PER_DRAW = 8
+PER_DRAW = 32
 """Thiele-Innes draws per NUTS draw (isotropic prior: the importance weights' pool)."""
 
 

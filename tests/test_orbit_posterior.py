@@ -122,6 +122,18 @@ def _synthetic(amp=3.0, seed=0, period=0.3, ecc=0.3):
     return d0._replace(y=y + rng.normal(size=n))
 
 
+def _elements_np(ti):
+    """(a, cos i, omega, node) of Thiele-Innes rows (n, 4), in numpy (Binnendijk's inversion,
+    written out here; node in [0, pi))."""
+    A, B, F, G = ti.T
+    u, v = 0.5 * np.sum(ti**2, 1), A * G - B * F
+    a = np.sqrt(u + np.sqrt(np.maximum(u**2 - v**2, 0)))
+    wpn, wmn = np.arctan2(B - F, A + G), np.arctan2(-B - F, A - G)
+    node = (0.5 * (wpn - wmn)) % np.pi
+    omega = (0.5 * (wpn + wmn) + np.pi * (0.5 * (wpn - wmn) < 0)) % (2 * np.pi)
+    return a, np.clip(v / a**2, -1, 1), omega, node
+
+
 def test_thiele_innes_volume_element_and_the_priors_it_implies():
     """The Jacobian behind ``infer.orbit.log_weight``: |d(A, B, F, G) / d(a, cos i, omega,
     node)| = a^3 (1 - cos^2 i), against jax's numerical Jacobian of ``thiele_innes`` to
@@ -141,8 +153,7 @@ def test_thiele_innes_volume_element_and_the_priors_it_implies():
     assert np.all(np.abs(np.abs(np.linalg.det(np.asarray(J))) / (x[:, 0] ** 3 * (1 - x[:, 1] ** 2)) - 1.0) < 1e-9)
     prior = IO.OrbitPrior(p_min=0.1, p_max=1.0, ti_sd=1.0, a_min=0.3, a_max=2.0)
     ti = rng.normal(0.0, prior.ti_sd, (200_000, 4))
-    a, inc, omega, node = (np.asarray(v) for v in O.elements_from_thiele_innes(*ti.T))
-    c = np.cos(inc)
+    a, c, omega, node = _elements_np(ti)
     edges = np.linspace(-1, 1, 11)
     ref = np.diff(edges / (1 + edges**2))  # the integral of (1 - c^2) / (1 + c^2)^2 over each bin (total 1)
     got = np.histogram(c, edges)[0] / len(c)
@@ -156,9 +167,8 @@ def test_thiele_innes_volume_element_and_the_priors_it_implies():
         assert np.all(np.abs(p - 0.1) < 0.015), p
     assert np.all(w[(a < prior.a_min) | (a > prior.a_max)] == 0)
     # the SBC's generator draws the same prior
-    dr = IO.prior_draws(np.random.default_rng(4), prior, 20_000)
-    a2, inc2, _, _ = (np.asarray(v) for v in O.elements_from_thiele_innes(*dr.T))
-    for x, lo, hi in ((np.cos(inc2), -1, 1), (a2, prior.a_min, prior.a_max)):
+    a2, c2, _, _ = _elements_np(IO.prior_draws(np.random.default_rng(4), prior, 20_000))
+    for x, lo, hi in ((c2, -1, 1), (a2, prior.a_min, prior.a_max)):
         p = np.histogram(x, np.linspace(lo, hi, 11))[0] / len(x)
         assert np.all(np.abs(p - 0.1) < 4 * np.sqrt(0.09 / len(x))), p
 
@@ -186,16 +196,14 @@ def test_orbit_z_scores_calibrated_over_the_isotropic_prior():
     z = {o: {"a": [], "inc": []} for o in priors}
     cond = jax.jit(IO.conditional, static_argnames=("prior",))  # the same Gaussian conditional for both priors
     for ti in IO.prior_draws(rng, priors["isotropic"], 150):
-        u = 0.5 * np.sum(ti**2)
-        truth = {"a": np.sqrt(u + np.sqrt(u**2 - (ti[0] * ti[3] - ti[1] * ti[2]) ** 2))}
-        truth["inc"] = np.arccos((ti[0] * ti[3] - ti[1] * ti[2]) / truth["a"] ** 2)
+        a_t, c_t, _, _ = _elements_np(ti[None])
+        truth = {"a": a_t[0], "inc": np.arccos(c_t[0])}
         d = d0._replace(y=jnp.asarray(cols @ ti + rng.normal(size=len(d0.y))))
         _, mean, Lq = (np.asarray(v) for v in cond(d, priors["gaussian"], P, e, tp))
         beta = mean + np.linalg.solve(Lq.T, rng.normal(size=(len(mean), 1000))).T
-        A, B, F, G = beta[:, ns:].T  # elements in numpy (the inverse of thiele_innes, as in physics/orbit.py)
-        u, v = 0.5 * (A**2 + B**2 + F**2 + G**2), A * G - B * F
-        a = np.sqrt(u + np.sqrt(np.maximum(u**2 - v**2, 0)))
-        el = {"a": a, "inc": np.arccos(np.clip(v / a**2, -1, 1))}
+        A, B, F, G = beta[:, ns:].T
+        a, c, _, _ = _elements_np(beta[:, ns:])
+        el = {"a": a, "inc": np.arccos(c)}
         for o, prior in priors.items():
             w = np.exp(IO.log_weight(A, B, F, G, prior))
             for k in ("a", "inc"):
@@ -329,8 +337,9 @@ def _sbc_ranks(d, prior, n_sims, seed, nuts):
 def test_orbit_sbc():
     """SBC of the orbit posterior (the model's own generative process, on the geometry of
     one simulated target of the default card; the multi-mode sampler, period aliases
-    included): PASS or INCONCLUSIVE, never FAIL.  ``ORBIT_SBC_SIMS`` (default 30) sets the
-    size; the verdict prints how many simulations a PASS needs (``infer.sbc.verdict``)."""
+    included): PASS or INCONCLUSIVE, never FAIL.  ``ORBIT_SBC_SIMS`` (default 60: a PASS
+    needs >= 59; ~7 min on 2 loaded cores) sets the size; the verdict prints how many
+    simulations a PASS needs (``infer.sbc.verdict``)."""
     import os
 
     import scipy.stats as sps
@@ -344,7 +353,7 @@ def test_orbit_sbc():
     thr = S.threshold(d, 0.3)
     # isotropic orientation, a uniform in [1, 5] x the threshold (the proposal's ti_sd ~ a_max)
     prior = IO.OrbitPrior(p_min=0.15, p_max=0.6, ti_sd=5.0 * thr, a_min=thr, a_max=5.0 * thr)
-    n_sims = int(os.environ.get("ORBIT_SBC_SIMS", "30"))
+    n_sims = int(os.environ.get("ORBIT_SBC_SIMS", "60"))
     ranks, names = _sbc_ranks(d, prior, n_sims, seed=7, nuts={"num_warmup": 150, "num_samples": 200,
                                                              "num_chains": 1})
     n_bins = n_bins_for(n_sims, 99)

@@ -81,14 +81,15 @@ plt.show()
 # ## The frame, and the target fitted without an orbit
 # `orbit_study.orbit_geometry` solves the frame (MAP + Laplace) from the reference
 # stars, fits the target's position and proper motion given it, and linearises the
-# target's observations there: its whitened residuals, its Jacobians with respect to its
-# own parameters and to the frame, and the frame's covariance. The uncertainty of each
-# observation is its own Table 1 sigma plus what the frame adds, `diag(Jg Sigma_g Jg^T)`.
+# target's observations there: its whitened residuals, its Jacobian with respect to its
+# own parameters, and the frame's covariance of its rows, `Jg Sigma_g Jg^T` (solves through
+# the frame MAP's factorisation). The uncertainty of each observation is its own Table 1
+# sigma plus what the frame adds, `diag(Jg Sigma_g Jg^T)`.
 
 # %%
 geo = orbit_study.orbit_geometry(sim, card)[0]
 d = orbit_study.orbit_data(geo)
-frame_sd = np.sqrt(np.einsum("ng,gh,nh->n", geo.Jg, geo.cov_g, geo.Jg)) * geo.sigma  # [rad]
+frame_sd = np.sqrt(np.diagonal(geo.k_frame)) * geo.sigma  # [rad]
 al = geo.al
 print(f"target source_id {geo.source_id}: {al.sum()} AL and {(~al).sum()} AC measurements")
 print(f"per-observation sigma AL {np.median(geo.sigma[al]) / C.UAS2RAD:.0f} uas (Table 1), "

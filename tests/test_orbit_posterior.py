@@ -73,7 +73,7 @@ def test_threshold_against_dense_fisher(tiny_orbit):
     """threshold() = median of 3 / sqrt(Fisher of the amplitude after the target's own
     parameters), against numpy's dense inverse with the covariance K built here."""
     _, g, d = tiny_orbit
-    K = np.eye(len(g.r)) + g.Jg @ g.cov_g @ g.Jg.T
+    K = np.eye(len(g.r)) + g.k_frame
     Ki = np.linalg.inv(K)
     rng = np.random.default_rng(0)  # the same draws threshold() makes with seed 0
     n = 40

@@ -235,3 +235,29 @@ def test_frames_first_laplace_draws_reproduce_the_covariance(frames_map):
     cons = frames_map.constraints
     viol = np.einsum("ksi,si->k", np.asarray(cons.Cs), np.asarray(ts)) + np.asarray(cons.Cg) @ np.asarray(tg)
     assert np.max(np.abs(viol)) < 1e-6 * C.UAS2RAD
+
+
+def test_frame_covariance_products_through_the_frames_first_factorisation(flat_map, frames_map):
+    """A target's frame covariance ``Jg Sigma_g Jg^T`` (and ``Sigma_g rhs``) through the
+    frames-first MAP's factorisation (``MapResult.cov_g_times``, ``orbit_study.frame_row_cov``:
+    what the 28-day detection study needs; that order forms no ``cov_g``) equals the product
+    with the stars-first MAP's dense ``cov_g`` to 1e-10 of its largest entry (a star's 64
+    rows as the target's; 24 right-hand sides per solve: two full chunks and a zero-padded
+    one).  Stars first: ``test_targets``; both orders against a dense KKT inverse with the
+    priors: ``test_detection28`` (slow)."""
+    from diffastro_bayes.analysis.orbit_study import frame_row_cov
+
+    res = flat_map
+    _, _, Jg = (np.asarray(a) for a in solver.linearize(res.layout, res.theta_s, res.theta_g, res.data, res.index))
+    rows = np.nonzero((np.asarray(res.data.source) == 5)[:, None] & np.asarray(res.data.observed))
+    jg, gidx = Jg[rows], np.asarray(res.index.gidx)[rows[0]]
+    G = res.layout.n_global
+    dense = np.zeros((len(jg), G + 1))
+    np.add.at(dense, (np.arange(len(jg))[:, None], gidx), jg)
+    dense = dense[:, :G]
+    cov_g = np.asarray(res.cov_g)
+    ref, ref_k = cov_g @ dense.T, dense @ cov_g @ dense.T
+    assert len(jg) % 24 and len(jg) > 48
+    got, got_k = np.asarray(frames_map.cov_g_times(dense.T, chunk=24)), frame_row_cov(frames_map, jg, gidx, chunk=24)
+    assert np.max(np.abs(got - ref)) < 1e-10 * np.max(np.abs(ref))
+    assert np.max(np.abs(got_k - ref_k)) < 1e-10 * np.max(np.abs(ref_k))

@@ -369,3 +369,15 @@ def test_frame_part_of_target_errors_against_the_laplace(seed):
     z = U[:, keep].T @ a / np.sqrt(lam[keep])
     print(f"\nseed {seed}: {len(res.constraints.names)} constraints; frame-mode z of the targets: {np.round(z, 2)}")
     assert 5 <= keep.sum() <= 20 and np.abs(z).max() < 3.3
+
+
+def test_held_out_laplace_through_the_factorisation_equals_dense_cov_g(held_out):
+    """``laplace`` with the product ``res.cov_g_times`` (the MAP's factorisation; what a
+    frames-first fit, which forms no ``cov_g``, provides) gives the dense ``cov_g``'s
+    estimate and own covariance exactly and its frame covariance to 1e-10 relative."""
+    res, tp = held_out
+    s_d, own_d, frame_d = (np.asarray(a) for a in targets.laplace(tp, res.theta_g, res.cov_g))
+    s_p, own_p, frame_p = (np.asarray(a) for a in targets.laplace(tp, res.theta_g, res.cov_g_times))
+    np.testing.assert_array_equal(s_p, s_d)
+    np.testing.assert_array_equal(own_p, own_d)
+    assert np.max(np.abs(frame_p - frame_d)) < 1e-10 * np.max(np.abs(frame_d))

@@ -2,8 +2,10 @@
 
 :func:`orbit_geometry` solves the frame from the reference stars (held out), fits each
 target without an orbit (``analysis/targets.py``), and linearises the target's
-observations there: whitened residual rows, the Jacobians with respect to the target's
-own parameters and to the frame, the frame's Laplace covariance, and the matrix ``S``
+observations there: whitened residual rows, the Jacobian with respect to the target's
+own parameters, the frame's covariance of the rows ``Jg Sigma_g Jg^T`` (:func:`frame_row_cov`:
+solves through the frame MAP's factorisation, ``MapResult.cov_g_times``, so the frame's
+(G, G) covariance is never formed: 11k x 11k at 28 days), and the matrix ``S``
 from (ra*, dec) offsets on the sky to the reference frame's tangent coordinates (from
 the nominal attitude of the reference frame: known to the analyst, not the truth).
 :func:`orbit_data` turns that into ``infer.orbit.OrbitData`` (with or without the
@@ -44,12 +46,11 @@ class TargetGeometry(NamedTuple):
 
     r: np.ndarray  # (n,) whitened residuals at the orbit-free fit
     Js: np.ndarray  # (n, ns) whitened
-    Jg: np.ndarray  # (n, G) whitened, the full frame Jacobian
+    k_frame: np.ndarray  # (n, n) whitened: Jg Sigma_g Jg^T, the frame's covariance of the rows
     sigma: np.ndarray  # (n,) each row's sigma [rad]
     al: np.ndarray  # (n,) True: an AL row
     t: np.ndarray  # (n,) time [d]
     sky: np.ndarray  # (2, 2)
-    cov_g: np.ndarray  # (G, G) the frame's Laplace covariance
     s_hat: np.ndarray  # (ns,)
     gmag: float
     source_id: int
@@ -73,22 +74,35 @@ def sky_matrix(card: dict, ra: float, dec: float) -> np.ndarray:
     return np.asarray(jax.jacfwd(f)(jnp.zeros(2)))
 
 
-def orbit_geometry(sim: xr.DataTree, card: dict) -> list[TargetGeometry]:
-    """Every target's :class:`TargetGeometry` (held out: the frame from the reference stars)."""
+def frame_row_cov(res, jg, gidx, chunk: int = 128) -> np.ndarray:
+    """``Jg Sigma_g Jg^T`` (n, n) for rows whose frame Jacobian is ``jg`` (n, k) on the
+    globals ``gidx`` (n, k) (``solver.linearize``'s local form; index G: none), with the
+    frame MAP ``res``'s constrained Laplace covariance applied through its factorisation
+    (``res.cov_g_times``), ``chunk`` rows' columns at a time: memory G x chunk, not G x G."""
+    G = res.layout.n_global
+    n = len(jg)
+    out = np.empty((n, n))
+    for i in range(0, n, chunk):
+        j = np.arange(i, min(i + chunk, n))
+        rhs = np.zeros((G + 1, len(j)))
+        np.add.at(rhs, (gidx[j], np.arange(len(j))[:, None]), jg[j])
+        x = np.vstack([np.asarray(res.cov_g_times(rhs[:G], chunk)), np.zeros((1, len(j)))])  # (G + 1, m)
+        out[:, j] = np.einsum("nk,nkm->nm", jg, x[gidx])
+    return 0.5 * (out + out.T)
+
+
+def orbit_geometry(sim: xr.DataTree, card: dict, res=None) -> list[TargetGeometry]:
+    """Every target's :class:`TargetGeometry` (held out: the frame from the reference stars;
+    either elimination order of the solver); ``res``: that frame's MAP if already solved."""
     from diffastro_bayes.infer import fit
 
     is_t = _targets.target_mask(sim)
-    res = fit.solve_map(_targets.subset(sim, ~is_t), card)
+    res = fit.solve_map(_targets.subset(sim, ~is_t), card) if res is None else res
     tgt_tree = _targets.subset(sim, is_t)
     tp = _targets.problem(tgt_tree, card)
-    s_hat, _, _ = _targets.laplace(tp, res.theta_g, res.cov_g)
+    s_hat, _, _ = _targets.laplace(tp, res.theta_g, res.cov_g_times)
     r, Js, Jg = (np.asarray(a) for a in solver.linearize(tp.lay, s_hat, res.theta_g, tp.data, tp.idx))
-    G = tp.lay.n_global
     gidx = np.asarray(tp.idx.gidx)
-    n_obs = len(gidx)
-    full = np.zeros((n_obs, 2, G + 1))
-    np.add.at(full, (np.arange(n_obs)[:, None, None], np.arange(2)[None, :, None], gidx[:, None, :]), Jg)
-    full = full[..., :G]
     cd = tgt_tree["constant_data"]
     t_obs, src = cd["t"].values, np.asarray(tp.data.source)
     observed = np.asarray(tp.data.observed)
@@ -98,10 +112,10 @@ def orbit_geometry(sim: xr.DataTree, card: dict) -> list[TargetGeometry]:
         m = (src == k)[:, None] & observed  # (obs, 2)
         rows = np.nonzero(m)
         out.append(TargetGeometry(
-            r=r[rows], Js=Js[rows], Jg=full[rows], sigma=sig[rows], al=rows[1] == 0, t=t_obs[rows[0]],
+            r=r[rows], Js=Js[rows], k_frame=frame_row_cov(res, Jg[rows], gidx[rows[0]]), sigma=sig[rows],
+            al=rows[1] == 0, t=t_obs[rows[0]],
             sky=sky_matrix(card, float(cd["ra"].values[k]), float(cd["dec"].values[k])),
-            cov_g=np.asarray(res.cov_g), s_hat=np.asarray(s_hat[k]), gmag=float(tp.gmag[k]),
-            source_id=int(tp.source_id[k])))
+            s_hat=np.asarray(s_hat[k]), gmag=float(tp.gmag[k]), source_id=int(tp.source_id[k])))
     return out
 
 
@@ -114,9 +128,8 @@ def orbit_data(g: TargetGeometry, *, frame: bool = True, gmag: float | None = No
         s0_al, s0_ac = (float(np.ravel(v)[0]) for v in instrument.noise_sigma(np.array([g.gmag]),
                                                                                allow_extrapolation=True))
         scale = np.where(g.al, s0_al / s_al, s0_ac / s_ac)  # whitened rows: multiply by sigma_old / sigma_new
-    return _orbit.make_data(jnp.asarray(g.r * scale), jnp.asarray(g.Js * scale[:, None]),
-                            jnp.asarray(g.Jg * scale[:, None]), g.t, g.sky, jnp.asarray(g.cov_g), g.s_hat,
-                            frame=frame)
+    return _orbit.make_data(jnp.asarray(g.r * scale), jnp.asarray(g.Js * scale[:, None]), None, g.t, g.sky, None,
+                            g.s_hat, frame=frame, k_frame=jnp.asarray(scale[:, None] * g.k_frame * scale[None, :]))
 
 
 def threshold(d: _orbit.OrbitData, period: float, ecc: float = 0.0, n_orient: int = 200, seed: int = 0,

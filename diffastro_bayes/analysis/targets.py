@@ -192,13 +192,17 @@ def frame_jacobian(lay: Layout, data, idx, prior_s, theta_g, s, t_df=None):
 def laplace(tp: TargetProblem, theta_g, cov_g, s0=None):
     """Held-out Laplace reconstruction: estimate (T, ns), ``cov_own = D^-1`` and
     ``cov_frame = A Sigma_g A^T`` (T, ns, ns), for the frame MAP ``theta_g`` with its
-    (constrained) Laplace covariance ``cov_g`` (G, G)."""
+    (constrained) Laplace covariance ``cov_g``: the (G, G) matrix, or the product
+    ``rhs (G, m) -> Sigma_g rhs`` (``MapResult.cov_g_times``: through the MAP's
+    factorisation, in either elimination order; ``T ns`` right-hand sides)."""
     s0 = start(tp) if s0 is None else s0
     ps = _prior_s(tp.prior)
     s, D = solve_given(tp.lay, tp.data, tp.idx, ps, theta_g, s0, tp.t_df)
     _check_finite(tp, s, D)
     A = frame_jacobian(tp.lay, tp.data, tp.idx, ps, theta_g, s, tp.t_df)
-    cov_frame = jnp.einsum("tig,gh,tjh->tij", A, cov_g, A)
+    T, ns, G = A.shape
+    SA = cov_g(A.reshape(T * ns, G).T) if callable(cov_g) else cov_g @ A.reshape(T * ns, G).T  # (G, T ns)
+    cov_frame = jnp.einsum("tig,gtj->tij", A, SA.reshape(G, T, ns))
     return s, jnp.linalg.inv(D), cov_frame
 
 
@@ -307,7 +311,7 @@ def map_targets(sim: xr.DataTree, card: dict, mode: str | None = None) -> dict:
     res = fit.solve_map(frame_tree, card)
     truth = None
     if mode == "held_out":
-        s, own, frame = laplace(tp, res.theta_g, res.cov_g)
+        s, own, frame = laplace(tp, res.theta_g, res.cov_g_times)
         cov = own + frame
         ref_s = np.asarray(res.theta_s)
         if "truth" in sim.children:
@@ -343,7 +347,7 @@ def group(fit: xr.DataTree, tgt_tree: xr.DataTree, card: dict, *, mode: str, res
 
     ``fit``: the fit tree (its ``posterior`` frame draws, ``point_estimate``, ``truth``);
     ``tgt_tree``: the simulation restricted to the targets (:func:`subset`); ``res``: the
-    MAP result of a MAP fit (its ``cov_g``, ``cov_s``), None for NUTS; ``target_index``:
+    MAP result of a MAP fit (its ``cov_g_times``, ``cov_s``), None for NUTS; ``target_index``:
     the targets' positions on the fit's ``source`` (joint mode)."""
     tp = problem(tgt_tree, card)
     lay, names = tp.lay, tp.lay.star_names()
@@ -353,7 +357,7 @@ def group(fit: xr.DataTree, tgt_tree: xr.DataTree, card: dict, *, mode: str, res
     ps = _prior_s(tp.prior)
     if mode == "held_out":
         if res is not None:
-            s_hat, cov_own, cov_frame = laplace(tp, res.theta_g, res.cov_g)
+            s_hat, cov_own, cov_frame = laplace(tp, res.theta_g, res.cov_g_times)
             cov = cov_own + cov_frame
         else:
             s_hat, D = solve_given(lay, tp.data, tp.idx, ps, g_map, start(tp), tp.t_df)

@@ -72,6 +72,24 @@ class MapResult:
     gauge: gauge.GaugeAnalysis | None = None
     order: str = elimination.STARS  # the solver's elimination order (solver.order)
     var_g: jax.Array | None = None  # (G,) marginal variances of the globals (always set by solve_map)
+    fac: solver.Factor | None = None  # the factorisation cov_s / var_g came from (in the layout of ``order``)
+
+    def cov_g_times(self, rhs, chunk: int = 128) -> jax.Array:
+        """``cov_g @ rhs`` (G, m) for ``rhs`` (G, m), without forming ``cov_g``: solves of the
+        constrained (gauge-fixed, prior-included) normal system through :attr:`fac`, in
+        either elimination order (the globals' block of the inverse KKT matrix: the star
+        and constraint right-hand sides zero).  Columns go ``chunk`` at a time (zero-padded:
+        one compiled shape)."""
+        lay, rhs = self.layout, jnp.asarray(rhs)
+        m = rhs.shape[1]
+        pad = jnp.pad(rhs, ((0, 0), (0, -m % chunk)))
+        n_cons = self.fac.lu[0].shape[0] - self.fac.dg.shape[0]  # the multipliers follow the kept block
+        out = []
+        for i in range(0, pad.shape[1], chunk):
+            e, r = elimination.split(lay, self.order, jnp.zeros((lay.n_src, lay.ns, chunk)), pad[:, i : i + chunk])
+            xe, xr = solver.kkt_solve(self.fac, e, r, jnp.zeros((n_cons, chunk)))
+            out.append(elimination.join(lay, self.order, xe, xr)[1])
+        return jnp.concatenate(out, axis=1)[:, :m]
 
     @property
     def params(self) -> dict:
@@ -451,7 +469,7 @@ def solve_map(tree: xr.DataTree, card: dict | None = None, *, progress: bool = F
     else:  # nothing G x G: the marginal variances of the globals only
         (cov_s, var_g), cov_g = solver.marginals(fac, lay, order), None
     return MapResult(lay, data, idx, prior, cons, theta_s, theta_g, cov_s, cov_g, it, converged,
-                     step / C.UAS2RAD, t_df, card, analysis, order, var_g)
+                     step / C.UAS2RAD, t_df, card, analysis, order, var_g, fac)
 
 
 def _check_rank(fac: solver.Factor, lay: Layout, cons: solver.Constraints, order: str = elimination.STARS) -> None:

@@ -82,12 +82,14 @@ class OrbitPrior(NamedTuple):
     s_scale: float = 1000.0
 
 
-def make_data(r, Js, Jg, t, sky, cov_g, s_hat, frame: bool = True) -> OrbitData:
+def make_data(r, Js, Jg, t, sky, cov_g, s_hat, frame: bool = True, k_frame=None) -> OrbitData:
     """:class:`OrbitData` from the whitened residual rows ``r`` (n,), ``Js`` (n, ns), the
     full frame Jacobian ``Jg`` (n, G), times ``t`` (n,), ``sky`` (2, 2), the frame's
-    covariance ``cov_g`` (G, G); ``frame=False``: own noise only (``K = I``)."""
+    covariance ``cov_g`` (G, G); ``frame=False``: own noise only (``K = I``).  ``k_frame``:
+    ``Jg cov_g Jg^T`` (n, n) already formed (then ``Jg`` and ``cov_g`` are not read)."""
     n = len(r)
-    K = jnp.eye(n) + (Jg @ cov_g @ Jg.T if frame else 0.0)
+    k_frame = (Jg @ cov_g @ Jg.T if k_frame is None else k_frame) if frame else 0.0
+    K = jnp.eye(n) + k_frame
     L = jnp.linalg.cholesky(K)
     solve = functools.partial(jax.scipy.linalg.solve_triangular, L, lower=True)
     Ms = solve(Js)

@@ -23,6 +23,8 @@ threshold grows as ~ (P / baseline)^2): the period grid is chosen per baseline.
 
 from __future__ import annotations
 
+import logging
+import time
 from typing import NamedTuple
 
 import jax
@@ -39,6 +41,7 @@ from diffastro_bayes.physics import orbit as O
 from diffastro_bayes.physics.geometry import to_tangent
 
 ELEMENTS = tuple(O.ELEMENT_UNITS)
+logger = logging.getLogger(__name__)
 
 
 class TargetGeometry(NamedTuple):
@@ -140,17 +143,22 @@ def threshold(d: _orbit.OrbitData, period: float, ecc: float = 0.0, n_orient: in
     inc = np.arccos(rng.uniform(-1, 1, n_orient))
     omega, node, phase = (rng.uniform(0, 2 * np.pi, n_orient), rng.uniform(0, np.pi, n_orient),
                           rng.uniform(0, 1, n_orient))
-    Ms = d.Ms
-    Qs, _ = jnp.linalg.qr(Ms)
-
-    def one(i, w, n, ph):
-        cols = _orbit.orbit_columns(d, period, ecc, ph * period)
-        u = cols @ jnp.stack(O.thiele_innes(1.0, i, w, n))
-        u_perp = u - Qs @ (Qs.T @ u)
-        return k_sigma / jnp.sqrt(u_perp @ u_perp)
-
-    vals = jax.jit(jax.vmap(one))(*(jnp.asarray(a) for a in (inc, omega, node, phase)))
+    vals = _thresholds(d, period, ecc, *(jnp.asarray(a) for a in (inc, omega, node, phase)), k_sigma)
     return float(np.median(np.asarray(vals)))
+
+
+@jax.jit
+def _thresholds(d, period, ecc, inc, omega, node, phase, k_sigma):
+    """``k_sigma / |u_perp|`` per orientation: ``u`` the whitened column of a unit orbit,
+    ``u_perp`` its part orthogonal to the target's own parameters.  One triangular solve
+    with every orientation's column (one compiled program per data shape)."""
+    def raw(i, w, n, ph):
+        return _orbit.orbit_columns(d, period, ecc, ph * period, whiten=False) @ jnp.stack(O.thiele_innes(1.0, i, w, n))
+
+    u = jax.scipy.linalg.solve_triangular(d.L, jax.vmap(raw, out_axes=1)(inc, omega, node, phase), lower=True)
+    Qs, _ = jnp.linalg.qr(d.Ms)
+    u_perp = u - Qs @ (Qs.T @ u)
+    return k_sigma / jnp.sqrt(jnp.sum(u_perp**2, axis=0))
 
 
 def posterior(g: TargetGeometry, prior: _orbit.OrbitPrior, **kw) -> dict:
@@ -241,9 +249,12 @@ def detection_table(card: dict, *, baselines_transits=(8,), gmags=(13.0, 14.0, 1
         c = cards.override(card, {"scan": {"n_transits": int(n_tr)},
                                   "targets": {"n": n_targets, "pattern": "disc", "radius_max_deg": 0.1, "gmag": 15.0,
                                               "orbit": {"a_uas": 0.0}}})
+        t0 = time.perf_counter()
         geos = orbit_geometry(simulate(c, seed=seed), c)
         law = scanning.build_scan(c)
         baseline = float(law.frame_t[-1] - law.frame_t[0])
+        logger.info(f"{n_tr} transits ({baseline:.2f} d): frame solved and {len(geos)} targets linearised "
+                    f"({np.median([len(g.r) for g in geos]):.0f} rows each) in {time.perf_counter() - t0:.0f} s")
         for gmag in gmags:
             s_al = float(instrument.noise_sigma(np.array([gmag]), allow_extrapolation=True)[0][0])
             data = [(orbit_data(g, gmag=gmag), orbit_data(g, gmag=gmag, frame=False)) for g in geos]

@@ -98,14 +98,15 @@ def make_data(r, Js, Jg, t, sky, cov_g, s_hat, frame: bool = True, k_frame=None)
                      jnp.sqrt(jnp.diag(jnp.linalg.inv(D))))
 
 
-def orbit_columns(d: OrbitData, period, ecc, tperi):
-    """The whitened design columns (n, 4) of ``A, B, F, G`` (``L^-1 Jpos S d(ra*, dec)/dTI``)."""
+def orbit_columns(d: OrbitData, period, ecc, tperi, whiten: bool = True):
+    """The whitened design columns (n, 4) of ``A, B, F, G`` (``L^-1 Jpos S d(ra*, dec)/dTI``;
+    ``whiten=False``: without the ``L^-1``)."""
     X, Y = O.unit_orbit(d.t, period, ecc, tperi)
     zero = jnp.zeros_like(X)
     basis = jnp.stack([jnp.stack([zero, X]), jnp.stack([X, zero]), jnp.stack([zero, Y]), jnp.stack([Y, zero])])
     o = jnp.einsum("ij,kjn->kin", d.sky, basis)  # (4, 2, n) in (eta, zeta)
     cols = jnp.einsum("ni,kin->nk", d.Jpos, o)
-    return jax.scipy.linalg.solve_triangular(d.L, cols, lower=True)
+    return jax.scipy.linalg.solve_triangular(d.L, cols, lower=True) if whiten else cols
 
 
 def _design(d: OrbitData, prior: OrbitPrior, period, ecc, tperi):

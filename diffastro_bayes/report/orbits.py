@@ -19,7 +19,8 @@ def figure_detection(df: pd.DataFrame):
     against the target's G, a line per period (solid: with the frame's covariance; dotted:
     the target's own noise alone), and Table 1's white-noise expectation (grey)."""
     groups = list(df.groupby("n_transits"))
-    fig, axes = plt.subplots(1, len(groups), figsize=(5.2 * len(groups), 4.2), constrained_layout=True, squeeze=False)
+    fig, axes = plt.subplots(1, len(groups), figsize=(5.2 * len(groups), 4.2), constrained_layout=True, squeeze=False,
+                             sharey=True)
     for ax, (_, g) in zip(axes[0], groups):
         for i, (p, gp) in enumerate(g.groupby("period_d")):
             gp = gp.sort_values("G")
@@ -49,6 +50,17 @@ def markdown_table(df: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
+def frame_table(df: pd.DataFrame) -> str:
+    """What the frame adds: the threshold with the frame's covariance over the target's
+    own (Table 1) noise alone, ``100 (with / own - 1)`` [%], per (baseline, G) row and period."""
+    piv = df.pivot_table(index=["baseline_d", "G"], columns="period_d", values="frame_adds_pct")
+    head = ["baseline [d]", "G", *[f"P = {p:g} d" for p in piv.columns]]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for (b, gm), row in piv.iterrows():
+        lines.append(f"| {b:g} | {gm:g} | " + " | ".join(f"{v:.2f} %" for v in row.values) + " |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     from diffastro_bayes import cards
     from diffastro_bayes.analysis import orbit_study
@@ -72,7 +84,8 @@ def main(argv=None) -> int:
     except DiffastroError as err:  # a user mistake: one line, no traceback (as the diffastro CLI)
         ap.exit(2, f"{ap.prog}: error: {err}\n")
     write_csv(Path(out) / "orbit_detection.csv", df)
-    md = markdown_table(df)
+    md = markdown_table(df) + "\n\nWhat the frame adds to the threshold (with the frame / own noise alone - 1):\n\n" + \
+        frame_table(df)
     write_text(Path(out) / "orbit_detection.md", md + "\n")
     save_figure(figure_detection(df), Path(out) / "fig_orbit_detection.png")
     print(md)

@@ -100,7 +100,9 @@ def orbit_geometry(sim: xr.DataTree, card: dict, res=None) -> list[TargetGeometr
     from diffastro_bayes.infer import fit
 
     is_t = _targets.target_mask(sim)
+    t0 = time.perf_counter()
     res = fit.solve_map(_targets.subset(sim, ~is_t), card) if res is None else res
+    t1 = time.perf_counter()
     tgt_tree = _targets.subset(sim, is_t)
     tp = _targets.problem(tgt_tree, card)
     s_hat, _, _ = _targets.laplace(tp, res.theta_g, res.cov_g_times)
@@ -119,6 +121,8 @@ def orbit_geometry(sim: xr.DataTree, card: dict, res=None) -> list[TargetGeometr
             al=rows[1] == 0, t=t_obs[rows[0]],
             sky=sky_matrix(card, float(cd["ra"].values[k]), float(cd["dec"].values[k])),
             s_hat=np.asarray(s_hat[k]), gmag=float(tp.gmag[k]), source_id=int(tp.source_id[k])))
+    logger.info(f"frame MAP ({res.order} first) {t1 - t0:.0f} s; the targets' fits and their rows' frame "
+                f"covariance {time.perf_counter() - t1:.0f} s")
     return out
 
 

@@ -63,7 +63,7 @@ class MapResult:
     theta_s: jax.Array
     theta_g: jax.Array
     cov_s: jax.Array  # (src, ns, ns)
-    cov_g: jax.Array | None  # (G, G); None for the "frames" elimination order (see var_g)
+    cov_g: jax.Array | None  # (G, G); None for the "frames" elimination order (see var_g, cov_g_times)
     n_iter: int
     converged: bool
     last_step_uas: float
@@ -80,6 +80,8 @@ class MapResult:
         either elimination order (the globals' block of the inverse KKT matrix: the star
         and constraint right-hand sides zero).  Columns go ``chunk`` at a time (zero-padded:
         one compiled shape)."""
+        if self.fac is None:
+            raise ValueError("this MapResult holds no factorisation (cov_g_times needs solve_map's)")
         lay, rhs = self.layout, jnp.asarray(rhs)
         m = rhs.shape[1]
         pad = jnp.pad(rhs, ((0, 0), (0, -m % chunk)))

@@ -76,6 +76,20 @@ def test_laplace_draws_reproduce_the_covariance(small_map):
     assert np.max(np.abs(viol)) < 1e-6 * C.UAS2RAD
 
 
+def test_laplace_draws_through_the_stored_factorisation_equal_a_fresh_one(tiny_map):
+    """``laplace_draws`` reuses ``MapResult.fac`` (the factorisation the covariance came
+    from, possibly a step before the MAP: ``fit.REFACTOR_UAS``); the same seed through a
+    factorisation made afresh at the MAP gives the same draws to 1e-8 of each block's sd."""
+    import dataclasses
+
+    a = fit.laplace_draws(tiny_map, 20, seed=5)
+    b = fit.laplace_draws(dataclasses.replace(tiny_map, fac=None), 20, seed=5)
+    sd = tiny_map.sd()
+    for name in a:
+        scale = float(np.max(np.asarray(sd[name]))) if name in sd else 1.0
+        assert np.max(np.abs(np.asarray(a[name]) - np.asarray(b[name]))) <= 1e-8 * scale, name
+
+
 @pytest.mark.parametrize("order", ["stars", "frames"])
 @pytest.mark.parametrize("model", [{}, {"quadratic": True, "parallax": True}, {"calibration": False, "proper_motion": False}])
 def test_structured_assembly_equals_sparse_normal_matrix(tiny_sim, model, order):

@@ -518,7 +518,9 @@ def recorded_card(tree: xr.DataTree) -> dict:
 
 
 def laplace_draws(res: MapResult, n_draws: int, seed: int = 0) -> dict:
-    """Draws from the constrained Laplace approximation (named arrays, leading dim draw).
+    """Draws from the constrained Laplace approximation (named arrays, leading dim draw),
+    through the factorisation of ``res`` (``MapResult.fac``: the one ``cov_s`` and ``var_g``
+    came from, so the draws' covariance is the reported Laplace covariance).
 
     The standard normals come from ``numpy.random.default_rng(seed)`` (per chunk of 50
     draws: the observations', the stars', the globals'), so the same seed gives the same
@@ -527,9 +529,11 @@ def laplace_draws(res: MapResult, n_draws: int, seed: int = 0) -> dict:
     r, Js, Jg = solver.linearize(lay, res.theta_s, res.theta_g, res.data, res.index)
     wf = np.ones(r.shape) if res.t_df is None else solver.obs_weights(r, res.t_df)[1]
     cs_f, cg_f = _fisher_curvatures(res.theta_s, res.theta_g, res.prior)
-    nm = solver.normal_at(lay, res.theta_s, res.theta_g, res.data, res.index, res.prior, t_df=res.t_df,
-                          order=res.order)
-    fac, _ = solver.factorize(nm, elimination.split_constraints(lay, res.order, res.constraints.arrays()))
+    fac = res.fac  # the factorisation the Laplace covariance came from: draws with exactly its covariance
+    if fac is None:  # a MapResult made by hand
+        nm = solver.normal_at(lay, res.theta_s, res.theta_g, res.data, res.index, res.prior, t_df=res.t_df,
+                              order=res.order)
+        fac, _ = solver.factorize(nm, elimination.split_constraints(lay, res.order, res.constraints.arrays()))
     rng = np.random.default_rng(seed)
     O, (S, ns), G = Js.shape[0], res.theta_s.shape, res.theta_g.shape[0]
     xs, xg = [], []

@@ -63,7 +63,7 @@ class MapResult:
     theta_s: jax.Array
     theta_g: jax.Array
     cov_s: jax.Array  # (src, ns, ns)
-    cov_g: jax.Array | None  # (G, G); None for the "frames" elimination order (see var_g)
+    cov_g: jax.Array | None  # (G, G); None for the "frames" elimination order (see var_g, cov_g_times)
     n_iter: int
     converged: bool
     last_step_uas: float
@@ -72,6 +72,26 @@ class MapResult:
     gauge: gauge.GaugeAnalysis | None = None
     order: str = elimination.STARS  # the solver's elimination order (solver.order)
     var_g: jax.Array | None = None  # (G,) marginal variances of the globals (always set by solve_map)
+    fac: solver.Factor | None = None  # the factorisation cov_s / var_g came from (in the layout of ``order``)
+
+    def cov_g_times(self, rhs, chunk: int = 128) -> jax.Array:
+        """``cov_g @ rhs`` (G, m) for ``rhs`` (G, m), without forming ``cov_g``: solves of the
+        constrained (gauge-fixed, prior-included) normal system through :attr:`fac`, in
+        either elimination order (the globals' block of the inverse KKT matrix: the star
+        and constraint right-hand sides zero).  Columns go ``chunk`` at a time (zero-padded:
+        one compiled shape)."""
+        if self.fac is None:
+            raise ValueError("this MapResult holds no factorisation (cov_g_times needs solve_map's)")
+        lay, rhs = self.layout, jnp.asarray(rhs)
+        m = rhs.shape[1]
+        pad = jnp.pad(rhs, ((0, 0), (0, -m % chunk)))
+        n_cons = self.fac.lu[0].shape[0] - self.fac.dg.shape[0]  # the multipliers follow the kept block
+        out = []
+        for i in range(0, pad.shape[1], chunk):
+            e, r = elimination.split(lay, self.order, jnp.zeros((lay.n_src, lay.ns, chunk)), pad[:, i : i + chunk])
+            xe, xr = solver.kkt_solve(self.fac, e, r, jnp.zeros((n_cons, chunk)))
+            out.append(elimination.join(lay, self.order, xe, xr)[1])
+        return jnp.concatenate(out, axis=1)[:, :m]
 
     @property
     def params(self) -> dict:
@@ -451,7 +471,7 @@ def solve_map(tree: xr.DataTree, card: dict | None = None, *, progress: bool = F
     else:  # nothing G x G: the marginal variances of the globals only
         (cov_s, var_g), cov_g = solver.marginals(fac, lay, order), None
     return MapResult(lay, data, idx, prior, cons, theta_s, theta_g, cov_s, cov_g, it, converged,
-                     step / C.UAS2RAD, t_df, card, analysis, order, var_g)
+                     step / C.UAS2RAD, t_df, card, analysis, order, var_g, fac)
 
 
 def _check_rank(fac: solver.Factor, lay: Layout, cons: solver.Constraints, order: str = elimination.STARS) -> None:
@@ -498,7 +518,9 @@ def recorded_card(tree: xr.DataTree) -> dict:
 
 
 def laplace_draws(res: MapResult, n_draws: int, seed: int = 0) -> dict:
-    """Draws from the constrained Laplace approximation (named arrays, leading dim draw).
+    """Draws from the constrained Laplace approximation (named arrays, leading dim draw),
+    through the factorisation of ``res`` (``MapResult.fac``: the one ``cov_s`` and ``var_g``
+    came from, so the draws' covariance is the reported Laplace covariance).
 
     The standard normals come from ``numpy.random.default_rng(seed)`` (per chunk of 50
     draws: the observations', the stars', the globals'), so the same seed gives the same
@@ -507,9 +529,11 @@ def laplace_draws(res: MapResult, n_draws: int, seed: int = 0) -> dict:
     r, Js, Jg = solver.linearize(lay, res.theta_s, res.theta_g, res.data, res.index)
     wf = np.ones(r.shape) if res.t_df is None else solver.obs_weights(r, res.t_df)[1]
     cs_f, cg_f = _fisher_curvatures(res.theta_s, res.theta_g, res.prior)
-    nm = solver.normal_at(lay, res.theta_s, res.theta_g, res.data, res.index, res.prior, t_df=res.t_df,
-                          order=res.order)
-    fac, _ = solver.factorize(nm, elimination.split_constraints(lay, res.order, res.constraints.arrays()))
+    fac = res.fac  # the factorisation the Laplace covariance came from: draws with exactly its covariance
+    if fac is None:  # a MapResult made by hand
+        nm = solver.normal_at(lay, res.theta_s, res.theta_g, res.data, res.index, res.prior, t_df=res.t_df,
+                              order=res.order)
+        fac, _ = solver.factorize(nm, elimination.split_constraints(lay, res.order, res.constraints.arrays()))
     rng = np.random.default_rng(seed)
     O, (S, ns), G = Js.shape[0], res.theta_s.shape, res.theta_g.shape[0]
     xs, xg = [], []

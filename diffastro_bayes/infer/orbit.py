@@ -139,12 +139,14 @@ def prior_draws(rng: np.random.Generator, prior: OrbitPrior, n: int) -> np.ndarr
     return np.stack([np.asarray(x) for x in O.thiele_innes(a, np.arccos(ci), w, nd)], 1)
 
 
-def make_data(r, Js, Jg, t, sky, cov_g, s_hat, frame: bool = True) -> OrbitData:
+def make_data(r, Js, Jg, t, sky, cov_g, s_hat, frame: bool = True, k_frame=None) -> OrbitData:
     """:class:`OrbitData` from the whitened residual rows ``r`` (n,), ``Js`` (n, ns), the
     full frame Jacobian ``Jg`` (n, G), times ``t`` (n,), ``sky`` (2, 2), the frame's
-    covariance ``cov_g`` (G, G); ``frame=False``: own noise only (``K = I``)."""
+    covariance ``cov_g`` (G, G); ``frame=False``: own noise only (``K = I``).  ``k_frame``:
+    ``Jg cov_g Jg^T`` (n, n) already formed (then ``Jg`` and ``cov_g`` are not read)."""
     n = len(r)
-    K = jnp.eye(n) + (Jg @ cov_g @ Jg.T if frame else 0.0)
+    k_frame = (Jg @ cov_g @ Jg.T if k_frame is None else k_frame) if frame else 0.0
+    K = jnp.eye(n) + k_frame
     L = jnp.linalg.cholesky(K)
     solve = functools.partial(jax.scipy.linalg.solve_triangular, L, lower=True)
     Ms = solve(Js)
@@ -153,14 +155,15 @@ def make_data(r, Js, Jg, t, sky, cov_g, s_hat, frame: bool = True) -> OrbitData:
                      jnp.sqrt(jnp.diag(jnp.linalg.inv(D))))
 
 
-def orbit_columns(d: OrbitData, period, ecc, tperi):
-    """The whitened design columns (n, 4) of ``A, B, F, G`` (``L^-1 Jpos S d(ra*, dec)/dTI``)."""
+def orbit_columns(d: OrbitData, period, ecc, tperi, whiten: bool = True):
+    """The whitened design columns (n, 4) of ``A, B, F, G`` (``L^-1 Jpos S d(ra*, dec)/dTI``;
+    ``whiten=False``: without the ``L^-1``)."""
     X, Y = O.unit_orbit(d.t, period, ecc, tperi)
     zero = jnp.zeros_like(X)
     basis = jnp.stack([jnp.stack([zero, X]), jnp.stack([X, zero]), jnp.stack([zero, Y]), jnp.stack([Y, zero])])
     o = jnp.einsum("ij,kjn->kin", d.sky, basis)  # (4, 2, n) in (eta, zeta)
     cols = jnp.einsum("ni,kin->nk", d.Jpos, o)
-    return jax.scipy.linalg.solve_triangular(d.L, cols, lower=True)
+    return jax.scipy.linalg.solve_triangular(d.L, cols, lower=True) if whiten else cols
 
 
 def _design(d: OrbitData, prior: OrbitPrior, period, ecc, tperi):

@@ -302,14 +302,34 @@ def initial_guess(lay: Layout, data: PlateData):
     plates = np.tile(np.array([1.0, 0, 0, 0, 1, 0]), (lay.n_frame, 1))
     if lay.n_plate_coef > 6:
         plates = np.pad(plates, ((0, 0), (0, lay.n_plate_coef - 6)))
-    for k in range(lay.n_frame):
-        for j, target in ((0, X), (1, Y)):
-            m = (frame == k) & observed[:, j]
-            if m.sum() >= 3:
-                M = np.stack([x[m], y[m], np.ones(m.sum())], 1)
-                plates[k, 3 * j:3 * j + 3] = np.linalg.lstsq(M, target[src[m]], rcond=None)[0]
+    for j, target in ((0, X), (1, Y)):
+        fitted, ok = _affine_fits(frame, x, y, target[src], observed[:, j], lay.n_frame)
+        plates[ok, 3 * j:3 * j + 3] = fitted[ok]
     theta_g = np.concatenate([plates[1:].reshape(-1), np.zeros(lay.n_cal)])
     return jnp.asarray(theta_s), jnp.asarray(theta_g)
+
+
+def _affine_fits(frame, x, y, t, mask, n_frame: int):
+    """Least-squares ``t ~ p0 x + p1 y + p2`` per frame over the masked rows, every frame at
+    once (a Python loop of ``lstsq`` was 0.4 s of a warm 7-day MAP): the normal equations of
+    the rows centred and scaled per frame (so their condition is the geometry's, not that of
+    columns of ~1e-3 rad against 1), solved 2 x 2 per frame.  Returns (n_frame, 3) and
+    whether each frame had the 3 rows a fit needs."""
+    f = frame[mask]
+    cnt = np.bincount(f, minlength=n_frame)
+
+    def mean(v):
+        return np.bincount(f, v, minlength=n_frame) / np.maximum(cnt, 1)
+
+    mx, my, mt = mean(x[mask]), mean(y[mask]), mean(t[mask])
+    u, v, w = x[mask] - mx[f], y[mask] - my[f], t[mask] - mt[f]
+    sx, sy = (np.where(s > 0, s, 1.0) for s in (np.sqrt(mean(u * u)), np.sqrt(mean(v * v))))
+    u, v = u / sx[f], v / sy[f]
+    A = np.stack([mean(u * u), mean(u * v), mean(u * v), mean(v * v)], 1).reshape(n_frame, 2, 2)
+    b = np.stack([mean(u * w), mean(v * w)], 1)[..., None]
+    p = (np.linalg.pinv(A) @ b)[..., 0]  # pinv: a frame whose stars are collinear gets the minimum-norm fit
+    a, c = p[:, 0] / sx, p[:, 1] / sy
+    return np.stack([a, c, mt - a * mx - c * my], 1), cnt >= 3
 
 
 # --- MAP ------------------------------------------------------------------------------------
@@ -318,13 +338,19 @@ def initial_guess(lay: Layout, data: PlateData):
 NON_GAUSSIAN_PRIORS = (solver.FAMILY_CODE["student_t"], solver.FAMILY_CODE["laplace"])
 """Prior families whose IRLS curvature differs from their Fisher curvature."""
 
-REFACTOR_UAS = 0.1
+REFACTOR_UAS = 20.0
 """A factorisation of the normal equations serves chord steps and the Laplace covariance
-while no prediction has moved by more than this [uas] since it was formed: the Jacobian
-(partial derivatives of field angles of ~1000 arcsec) then changes by < 1e-10 relative.
-The solve is: one Gauss-Newton step from the data-only start, Gauss-Newton steps until
-the steps are this small (typically one more: the second step moves ~0.01 uas), then
-chord steps, refactorising wherever a chord step fails to contract by 10."""
+while no prediction has moved by more than this [uas] since it was formed.  Measured
+(7 days, N ~ 300, default card): the marginal sd of every latent from the factorisation
+at a point d uas (largest prediction change) from the MAP differs from the one at the MAP
+by ~5e-10 d relative (d = 15.5: 7.3e-9, at most 1.2e-6 uas; d = 5.4e5: 3.5e-4), about
+d / (field-angle scale, ~1e9 uas), as the Jacobian changes; so 20 uas keeps the covariance
+to 1e-8 (``tests/test_solver.py`` checks that), and a chord step contracts the error by
+~1e-8.  The solve is: one Gauss-Newton step from the data-only start, Gauss-Newton steps
+until a step is this small (1-day cards: 1e7, 800, 2e-5 uas, three Gauss-Newton steps;
+7 days: 9e7, 5e5, 15 uas, then one chord step of 2e-6 uas), then chord steps,
+refactorising wherever a chord step fails to contract by 10.  (It was 0.1 uas, which
+took a fourth factorisation at 7 and 28 days for a covariance equal to 1e-8.)"""
 
 
 ac_cal_by_prior = cards.ac_cal_by_prior  # the predicate lives with the card schema (the solver reads it too)

@@ -187,6 +187,33 @@ def test_chord_steps_reach_the_gauss_newton_map(tiny_sim, monkeypatch):
     np.testing.assert_allclose(np.asarray(res2.theta_s[:, :2]), np.asarray(res.theta_s[:, :2]), rtol=0, atol=tol)
 
 
+def test_covariance_from_a_factorisation_near_the_map(tiny_sim, monkeypatch):
+    """fit.REFACTOR_UAS: a factorisation formed where no prediction is more than that from
+    the MAP serves the Laplace covariance.  The solve is started a few uas from the MAP (its
+    star positions moved by up to 5 uas, its proper motions by 5 uas per day: a first step of
+    ~6 uas, below REFACTOR_UAS), so the factorisation made there is reused for the chord
+    steps and the covariance: that must equal the covariance factorised at the MAP to 1e-8
+    relative (measured on the 7-day card: ~5e-10 per uas of distance)."""
+    card = cards.card_from_dict({**__import__("conftest").TINY, "priors": {"pm": {"scale": 5.0}, "cal": {"scale": 0.5}}})
+    res = fit.solve_map(tiny_sim, card)
+    lay = res.layout
+    d_s = np.random.default_rng(0).uniform(-1, 1, res.theta_s.shape) * 5 * C.UAS2RAD
+    start = (res.theta_s + d_s, res.theta_g)
+    monkeypatch.setattr(fit, "initial_guess", lambda lay, data: start)
+    n_fact = []
+    gnf = solver.gn_step_factor
+    monkeypatch.setattr(solver, "gn_step_factor", lambda *a, **k: n_fact.append(1) or gnf(*a, **k))
+    near = fit.solve_map(tiny_sim, card)
+    assert near.last_step_uas < 0.01 and near.converged and near.n_iter >= 2 and not n_fact  # the first step's factorisation, then chord steps
+    tol = 0.01 * C.UAS2RAD
+    np.testing.assert_allclose(np.asarray(near.theta_s[:, :2]), np.asarray(res.theta_s[:, :2]), rtol=0, atol=tol)
+    nm = solver.normal_at(lay, near.theta_s, near.theta_g, near.data, near.index, near.prior)
+    cov_s, cov_g = solver.covariance(solver.factorize(nm, near.constraints.arrays())[0], lay.n_global)
+    np.testing.assert_allclose(np.einsum("sii->si", np.asarray(near.cov_s)), np.einsum("sii->si", np.asarray(cov_s)),
+                               rtol=1e-8, atol=0)
+    np.testing.assert_allclose(np.diag(np.asarray(near.cov_g)), np.diag(np.asarray(cov_g)), rtol=1e-8)
+
+
 @pytest.fixture(scope="module")
 def frames_map(small_sim):
     card = cards.card_from_dict({**__import__("conftest").SMALL, **FLAT, "solver": {"elimination": "frames"}})

@@ -340,17 +340,17 @@ NON_GAUSSIAN_PRIORS = (solver.FAMILY_CODE["student_t"], solver.FAMILY_CODE["lapl
 
 REFACTOR_UAS = 20.0
 """A factorisation of the normal equations serves chord steps and the Laplace covariance
-while no prediction has moved by more than this [uas] since it was formed.  Measured
-(7 days, N ~ 300, default card): the marginal sd of every latent from the factorisation
-at a point d uas (largest prediction change) from the MAP differs from the one at the MAP
-by ~5e-10 d relative (d = 15.5: 7.3e-9, at most 1.2e-6 uas; d = 5.4e5: 3.5e-4), about
-d / (field-angle scale, ~1e9 uas), as the Jacobian changes; so 20 uas keeps the covariance
-to 1e-8 (``tests/test_solver.py`` checks that), and a chord step contracts the error by
-~1e-8.  The solve is: one Gauss-Newton step from the data-only start, Gauss-Newton steps
-until a step is this small (1-day cards: 1e7, 800, 2e-5 uas, three Gauss-Newton steps;
-7 days: 9e7, 5e5, 15 uas, then one chord step of 2e-6 uas), then chord steps,
-refactorising wherever a chord step fails to contract by 10.  (It was 0.1 uas, which
-took a fourth factorisation at 7 and 28 days for a covariance equal to 1e-8.)"""
+while no prediction has moved by more than this [uas] since it was formed.  Measured: the
+marginal variances from the factorisation at a point d uas (largest prediction change)
+from the MAP differ from those at the MAP by ~1e-9 d relative, as the Jacobian changes
+(7 days, N ~ 300: d = 15.5 gives sd 7.3e-9, at most 1.2e-6 uas, and d = 5.4e5 gives 3.5e-4;
+the tiny card: d ~ 6 gives variances 6.2e-9, ``tests/test_solver.py``), so at 20 uas the
+sd are kept to ~1e-8 relative, and a chord step contracts the error by ~1e-8.  The solve
+is: one Gauss-Newton step from the data-only start, Gauss-Newton steps until a step is
+this small, then chord steps, refactorising wherever a chord step fails to contract by 10
+(N ~ 1000, 1 day: 1e7, 800, 2e-5 uas, three Gauss-Newton steps; 7 days: 9e7, 5e5, 15 uas
+and one chord step of 2e-6 uas; 28 days: 3e8, 2e7, 2e5, 11 uas and a chord step).  It was
+0.1 uas, which took one more factorisation at 7 and 28 days."""
 
 
 ac_cal_by_prior = cards.ac_cal_by_prior  # the predicate lives with the card schema (the solver reads it too)

@@ -11,6 +11,7 @@ from conftest import TINY
 
 from diffastro_bayes import cards
 from diffastro_bayes.analysis import target_study as ts
+from diffastro_bayes.physics import constants as C
 
 FLAT = {"priors": {k: {"family": "flat"} for k in ("positions", "pm", "plate_linear", "plate_offset", "cal")}}
 
@@ -41,6 +42,37 @@ def test_study_tables_on_a_tiny_field():
     assert set(s.axis) == {"eta0", "zeta0"} and s.n.sum() == 12
     assert np.all(s.sd_frame_uas < s.sd_laplace_uas) and np.all(np.isfinite(s.ratio))
     assert b.radius_deg.max() > 0.2  # the line runs beyond the field's edge (0.2 deg)
+
+
+def test_redraw_noise_keeps_the_field_and_draws_new_noise(tiny_sim):
+    """Only the noise changes: observed - noise is the same to the bit's rounding (1e-9 uas),
+    the new noise has the file's sigmas (sd of noise / sigma 1 within 4 / sqrt(2 n)), the
+    unmeasured coordinates stay NaN, and the input tree is untouched."""
+    od0 = tiny_sim["observed_data"]["eta"].values.copy()
+    new = ts.redraw_noise(tiny_sim, np.random.default_rng(0))
+    np.testing.assert_array_equal(tiny_sim["observed_data"]["eta"].values, od0)
+    for k in ("eta", "zeta"):
+        old_clean = tiny_sim["observed_data"][k].values - tiny_sim["truth/effects"][f"noise_{k}"].values
+        new_clean = new["observed_data"][k].values - new["truth/effects"][f"noise_{k}"].values
+        np.testing.assert_allclose(new_clean, old_clean, rtol=0, atol=1e-9 * C.UAS2RAD, equal_nan=True)
+        np.testing.assert_array_equal(np.isnan(new["observed_data"][k].values),
+                                      np.isnan(tiny_sim["observed_data"][k].values))
+        z = new["truth/effects"][f"noise_{k}"].values / tiny_sim["constant_data"][f"sigma_{k}"].values
+        z0 = tiny_sim["truth/effects"][f"noise_{k}"].values / tiny_sim["constant_data"][f"sigma_{k}"].values
+        z, z0 = z[np.isfinite(z)], z0[np.isfinite(z0)]
+        assert abs(z.std() - 1) < 4 / np.sqrt(2 * z.size) and abs(z.mean()) < 4 / np.sqrt(z.size)
+        assert abs(np.corrcoef(z, z0)[0, 1]) < 4 / np.sqrt(z.size)  # a new draw, not the old one
+
+
+def test_redraw_noise_refuses_outliers(tiny_sim):
+    from diffastro_bayes import errors
+
+    s = tiny_sim.copy()
+    eff = s["truth/effects"].to_dataset().copy()
+    eff["outlier"] = eff["outlier"].copy(data=np.r_[1, np.zeros(eff.sizes["obs"] - 1)].astype(np.int8))
+    s["truth/effects"] = eff
+    with pytest.raises(errors.SimulationError, match="outliers"):
+        ts.redraw_noise(s, np.random.default_rng(0))
 
 
 @pytest.mark.slow
@@ -85,15 +117,14 @@ def _synthetic_study(rng, n_seeds, inflate=1.0):
     Laplace sd stated as that sd and the actual errors ``inflate`` times wider."""
     import pandas as pd
 
+    r = np.linspace(0.0, 0.24, 50)
     rows = []
     for scale in (1.0, 2.0):
-        for seed in range(n_seeds):
-            r = np.linspace(0.0, 0.24, 50)
-            sd = scale * (10.0 + 20.0 * r)
-            for axis in ts.AXES:
-                rows.append(pd.DataFrame({"noise_scale": scale, "seed": seed, "axis": axis, "radius_deg": r,
-                                          "sd_uas": sd, "sd_own_uas": sd, "sd_frame_uas": 0.0 * sd,
-                                          "error_uas": inflate * sd * rng.standard_normal(r.size)}))
+        sd = np.tile(scale * (10.0 + 20.0 * r), n_seeds * 2)
+        rows.append(pd.DataFrame({"noise_scale": scale, "seed": np.repeat(np.arange(n_seeds), 100),
+                                  "axis": np.tile(np.repeat(ts.AXES, 50), n_seeds), "radius_deg": np.tile(r, 2 * n_seeds),
+                                  "sd_uas": sd, "sd_own_uas": sd, "sd_frame_uas": 0.0 * sd,
+                                  "error_uas": inflate * sd * rng.standard_normal(sd.size)}))
     df = pd.concat(rows, ignore_index=True)
     one = df[df.noise_scale == 1.0].copy()
     one["distance_bin"] = np.minimum((one.radius_deg / 0.24 * 5).astype(int), 4)
@@ -101,17 +132,79 @@ def _synthetic_study(rng, n_seeds, inflate=1.0):
     return {"noise": a, "distance": b, "fits": ts.fits_table(a, b)}
 
 
+def _synthetic_redraws(rng, n_fields=3, n_redraws=60, inflate=1.0, frame_share=0.6):
+    """A :func:`ts.redraw_study` table with known truth: 5 bins x 10 targets per field and
+    axis; each redraw's error = a frame part common to the bin's targets (variance share
+    ``frame_share``) + independent own noise; the Laplace sd states the total, the actual
+    errors are ``inflate`` times wider.  Also the bin's joint covariance (per unit sd)."""
+    import pandas as pd
+
+    n_t = 50
+    r = np.linspace(0.0, 0.24, n_t)
+    k = np.minimum((r / 0.24 * 5).astype(int), 4)
+    sd = 10.0 + 20.0 * r
+    rows = []
+    for f in range(n_fields):
+        scale = 4.0 ** f  # fields with very different sd (a weak frame): each against its own
+        for axis in ts.AXES:
+            common = rng.standard_normal((n_redraws, 5))[:, k]
+            e = inflate * sd * scale * (np.sqrt(frame_share) * common
+                                        + np.sqrt(1 - frame_share) * rng.standard_normal((n_redraws, n_t)))
+            rows.append(pd.DataFrame({"seed": f, "redraw": np.repeat(np.arange(n_redraws), n_t), "axis": axis,
+                                      "source_id": np.tile(np.arange(n_t), n_redraws),
+                                      "radius_deg": np.tile(r, n_redraws), "error_uas": e.ravel(),
+                                      "sd_uas": np.tile(sd * scale, n_redraws), "distance_bin": np.tile(k, n_redraws),
+                                      "bin_deg": np.tile((k + 0.5) * 0.048, n_redraws)}))
+    cov = frame_share + (1 - frame_share) * np.eye(10)
+    return pd.concat(rows, ignore_index=True), cov
+
+
+def test_redraw_summary_ratio_and_its_bootstrap_error():
+    """The fixed-field ratio on synthetic redraws of known sd: it recovers the inflation
+    (to 4 of its standard errors), and its bootstrap error (redraws resampled within each
+    field, targets of a redraw together) matches the replication scatter of the ratio over
+    30 replications (to 30 %: the sd of 30 values is known to ~13 %) and the closed form
+    ``ratio_error_per_redraw / sqrt(K F)`` (to 25 %).  Independent errors would understate it
+    ~2x here (frame share 0.6, 10 targets a bin)."""
+    rng = np.random.default_rng(3)
+    ratios, errs = [], []
+    for _ in range(30):
+        df, cov = _synthetic_redraws(rng, n_fields=3, n_redraws=40, inflate=1.2)
+        s = ts.redraw_summary(df, n_boot=300)
+        ratios.append(s.ratio.to_numpy())
+        errs.append(s.ratio_err.to_numpy())
+    ratios, errs = np.asarray(ratios), np.asarray(errs)
+    scatter = ratios.std(0, ddof=1)
+    assert np.all(np.abs(ratios.mean(0) - 1.2) < 4 * scatter / np.sqrt(30))
+    np.testing.assert_allclose(errs.mean(0), scatter, rtol=0.3)
+    closed = 1.2 * ts.ratio_error_per_redraw(cov) / np.sqrt(40 * 3)
+    np.testing.assert_allclose(errs.mean(0), closed, rtol=0.25)
+    assert closed > 1.8 * 1.2 / np.sqrt(2 * 40 * 3 * 10)  # what independent targets would give
+    assert set(s.columns) >= {"ratio_lo", "ratio_hi", "mean_z", "mean_z_err", "n_fields", "n_redraws", "n_targets"}
+    assert s.n_fields.eq(3).all() and s.n_redraws.eq(40).all() and s.n_targets.eq(10).all()
+    np.testing.assert_allclose(ts.ratio_error_per_redraw(np.eye(10)), 1 / np.sqrt(20))
+    np.testing.assert_allclose(ts.ratio_error_per_redraw(np.ones((10, 10))), 1 / np.sqrt(2))
+
+
+def test_verdict_shows_refutes_or_leaves_open():
+    assert ts.verdict([1.02, 0.97], [0.02, 0.015]) == "yes"  # |off| + 2 se <= 0.10 everywhere
+    assert ts.verdict([1.02, 0.93], [0.02, 0.02]) == "inconclusive"  # 0.07 + 0.04 > 0.10
+    assert ts.verdict([1.02, 0.80], [0.02, 0.03]) == "no"  # 0.20 - 0.06 > 0.10
+    assert ts.verdict([1.0], [0.06]) == "inconclusive"  # not known well enough to show 10 %
+
+
 def test_target_findings_follow_their_criteria():
     """The paper's target-test verdicts (report.paper.target_findings) on synthetic errors of
-    known sd: Laplace right -> "yes", 30 % too small -> "no", 2 seeds -> "inconclusive"
-    (a ratio known only to ~10 % cannot be judged at 10 %)."""
+    known sd: over seeds, Laplace right -> "yes" (160 seeds: known to ~1.8 %), 30 % too small
+    -> "no", 2 seeds -> "inconclusive"; with the fixed-field check (``redraw``) that decides:
+    right -> "yes", 30 % off -> "no", too few redraws -> "inconclusive"."""
     from diffastro_bayes.report.paper import target_findings
 
     rng = np.random.default_rng(1)
-    study = _synthetic_study(rng, 40)
+    study = _synthetic_study(rng, 160)
     good = target_findings(study).set_index("finding")["reproduced"]
     assert list(good) == ["yes", "yes", "yes"]
-    d = study["distance"]  # 400 errors per bin: the ratio and the z-score sd known to ~3.5 %
+    d = study["distance"]
     assert np.all(np.abs(d.ratio - 1) < 4 * d.ratio_err) and np.all(np.abs(d.z_sd - 1) < 4 * d.z_sd_err)
     wide = _synthetic_study(rng, 40, inflate=1.3)
     assert target_findings(wide).iloc[2]["reproduced"] == "no"
@@ -119,6 +212,11 @@ def test_target_findings_follow_their_criteria():
     few = _synthetic_study(rng, 2)
     assert np.all(few["distance"].ratio_err > 0.05)
     assert target_findings(few).iloc[2]["reproduced"] == "inconclusive"
+    for inflate, n_redraws, expect in ((1.0, 400, "yes"), (1.3, 100, "no"), (1.0, 10, "inconclusive")):
+        df, _ = _synthetic_redraws(rng, n_fields=2, n_redraws=n_redraws, inflate=inflate)
+        row = target_findings({**few, "redraw": ts.redraw_summary(df, n_boot=300)}).iloc[2]
+        assert row["reproduced"] == expect, (inflate, n_redraws, row["this package"])
+        assert "fixed fields" in row["this package"]
 
 
 def test_weak_frame_seeds_are_those_far_above_the_median():

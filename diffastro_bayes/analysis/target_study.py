@@ -25,30 +25,31 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from diffastro_bayes import cards, simulate
+from diffastro_bayes import cards, errors, simulate
 from diffastro_bayes.analysis import targets
 from diffastro_bayes.physics import constants as C
 
 AXES = ("eta0", "zeta0")
 
 
+def _rows(r: dict, **labels) -> pd.DataFrame:
+    """The :func:`collect` rows of one :func:`targets.map_targets` result ``r``."""
+    var = np.diagonal(r["cov"], axis1=1, axis2=2)
+    own = np.diagonal(r["cov_own"], axis1=1, axis2=2)
+    return pd.concat([pd.DataFrame({
+        **labels, "source_id": r["source_id"], "axis": axis, "radius_deg": r["radius"] / C.DEG2RAD,
+        "error_uas": (r["estimate"][:, i] - r["truth"][:, i]) / C.UAS2RAD,
+        "sd_uas": np.sqrt(var[:, i]) / C.UAS2RAD, "sd_own_uas": np.sqrt(own[:, i]) / C.UAS2RAD,
+        "sd_frame_uas": np.sqrt(np.maximum(var[:, i] - own[:, i], 0.0)) / C.UAS2RAD})
+        for i, axis in enumerate(AXES)], ignore_index=True)
+
+
 def collect(card: dict, seeds, mode: str | None = None, **labels) -> pd.DataFrame:
     """One row per seed, target and position axis: ``error_uas`` (estimate - truth in the
     fit's gauge), ``sd_uas`` (Laplace), ``sd_own_uas`` (given the frame), ``sd_frame_uas``
     (what the frame adds, in quadrature), ``radius_deg``; ``labels`` become columns."""
-    rows = []
-    for seed in seeds:
-        r = targets.map_targets(simulate.simulate(card, seed=int(seed)), card, mode)
-        var = np.diagonal(r["cov"], axis1=1, axis2=2)
-        own = np.diagonal(r["cov_own"], axis1=1, axis2=2)
-        for i, axis in enumerate(AXES):
-            rows.append(pd.DataFrame({
-                **labels, "seed": int(seed), "source_id": r["source_id"], "axis": axis,
-                "radius_deg": r["radius"] / C.DEG2RAD,
-                "error_uas": (r["estimate"][:, i] - r["truth"][:, i]) / C.UAS2RAD,
-                "sd_uas": np.sqrt(var[:, i]) / C.UAS2RAD, "sd_own_uas": np.sqrt(own[:, i]) / C.UAS2RAD,
-                "sd_frame_uas": np.sqrt(np.maximum(var[:, i] - own[:, i], 0.0)) / C.UAS2RAD}))
-    return pd.concat(rows, ignore_index=True)
+    return pd.concat([_rows(targets.map_targets(simulate.simulate(card, seed=int(seed)), card, mode), **labels,
+                            seed=int(seed)) for seed in seeds], ignore_index=True)
 
 
 def noise_scale_study(card: dict, scales=(0.5, 1.0, 2.0, 4.0), seeds=range(5), mode=None) -> pd.DataFrame:
@@ -151,3 +152,121 @@ def weak_frame_seeds(df: pd.DataFrame, factor: float = 3.0) -> list:
     gauge's null threshold left to the data; README "The paper's two target tests")."""
     w = df[df.axis == AXES[0]].groupby("seed").sd_frame_uas.mean()
     return sorted(int(k) for k in w[w > factor * w.median()].index)
+
+
+# --- the Laplace sd against the scatter of the actual errors, at fixed fields -----------------------------
+
+
+def redraw_noise(sim, rng: np.random.Generator):
+    """``sim`` with only the observation noise drawn again: the noise-free observations
+    (observed minus ``truth/effects`` noise) plus Gaussian noise of the file's sigmas
+    (``constant_data/sigma_eta``, ``sigma_zeta``; NaN where a coordinate is not measured);
+    the field, the truth and everything else unchanged.  The AC pixel ``mu`` (where the
+    calibration polynomials are evaluated) keeps the first draw's: it moves by the AC noise,
+    1e-3..1e-2 of a 1966-pixel line, which moves a 2 mas calibration term by < 0.1 µas (the
+    simulated file itself evaluates the model at the noisy ``mu`` too)."""
+    od, cd, ef = sim["observed_data"], sim["constant_data"], sim["truth/effects"]
+    if "outlier" in ef and bool(np.any(ef["outlier"].values)):
+        raise errors.SimulationError("the noise of a simulation with outliers (truth.outlier_fraction > 0) "
+                                     "cannot be redrawn: the redraw would drop them")
+    obs, eff = od.to_dataset().copy(), ef.to_dataset().copy()
+    for k in ("eta", "zeta"):
+        sig = np.asarray(cd[f"sigma_{k}"].values)
+        new = sig * rng.standard_normal(sig.size)
+        obs[k] = obs[k].copy(data=np.asarray(od[k].values) - np.asarray(ef[f"noise_{k}"].values) + new)
+        eff[f"noise_{k}"] = eff[f"noise_{k}"].copy(data=new)
+    out = sim.copy()
+    out["observed_data"] = obs
+    out["truth/effects"] = eff
+    return out
+
+
+def redraw_study(card: dict, seeds=range(2), n_redraws: int = 100, n_targets: int = 50,
+                 radius_max_deg: float = 0.24, n_bins: int = 5, mode=None, rng_seed: int = 0,
+                 log=None) -> pd.DataFrame:
+    """The Laplace check at fixed fields: for each seed (a field: stars, calibration,
+    truth) ``n_redraws`` noise redraws (:func:`redraw_noise`), the frame and the targets
+    (on a line along scan to ``radius_max_deg``) solved again each time (``solve_map`` and
+    the target fit: nothing of the Laplace goes into the errors).  :func:`collect` rows
+    with a ``redraw`` column, binned (:func:`bin_distances`, on each target's mean radius
+    over the redraws).  ``log(str)`` is called after every field."""
+    card = cards.override(card, {"targets.n": n_targets, "targets.pattern": "line",
+                                 "targets.radius_max_deg": radius_max_deg})
+    rng = np.random.default_rng(rng_seed)
+    rows = []
+    for seed in seeds:
+        sim = simulate.simulate(card, seed=int(seed))
+        for k in range(n_redraws):
+            r = targets.map_targets(redraw_noise(sim, rng), card, mode)
+            rows.append(_rows(r, seed=int(seed), redraw=k))
+        if log is not None:
+            log(f"redraw study: seed {seed} done ({n_redraws} noise redraws)")
+    df = pd.concat(rows, ignore_index=True)
+    df["radius_deg"] = df.groupby(["seed", "source_id"]).radius_deg.transform("mean")
+    return bin_distances(df, n_bins)
+
+
+def redraw_summary(df: pd.DataFrame, by=("distance_bin", "axis"), n_boot: int = 2000, boot_seed: int = 0) -> pd.DataFrame:
+    """Per group of a :func:`redraw_study` table: ``ratio`` = sqrt of the mean over the
+    fields of (mean squared actual error over the redraws and the group's targets) / (mean
+    squared Laplace sd): the scatter of the actual errors over the Laplace-predicted sd,
+    each field against its own prediction (at a fixed field the Laplace sd is fixed, so
+    this is a clean variance ratio; equal weights keep a weak frame's 4-40x larger sd from
+    deciding alone).  ``ratio_err``: its bootstrap sd, redraws resampled within each field
+    (the targets of one redraw share its frame error, so they are resampled together);
+    ``ratio_lo`` / ``ratio_hi``: the bootstrap's 2.5 / 97.5 % points.  Also ``mean_z``
+    (mean error / sd: the bias, 0 for an unbiased MAP) with its bootstrap ``mean_z_err``,
+    ``sd_actual_uas`` and ``sd_laplace_uas`` (rms over everything), ``n_fields``,
+    ``n_redraws`` (per field), ``n_targets`` (per field), ``radius_deg`` (mean), ``bin_deg``."""
+    by = list(by)
+    d = df.assign(e2=df.error_uas**2, l2=df.sd_uas**2, z=df.error_uas / df.sd_uas)
+    per = d.groupby(list(dict.fromkeys([*by, "seed", "redraw"])))[["e2", "l2", "z"]].mean().reset_index()
+    seeds = sorted(per.seed.unique())
+    rng = np.random.default_rng(boot_seed)
+    n_red = {s: int(per[per.seed == s].redraw.nunique()) for s in seeds}
+    boot = {s: rng.integers(0, n_red[s], size=(n_boot, n_red[s])) for s in seeds}
+    raw_groups = dict(iter(d.groupby(by)))
+    out = []
+    for key, g in per.groupby(by):
+        e2, z, eb, zb = [], [], [], []
+        for s in seeds:
+            h = g[g.seed == s].sort_values("redraw")
+            if h.empty:
+                continue
+            E, L, Z = (h[c].to_numpy() for c in ("e2", "l2", "z"))
+            e2.append(E.mean() / L.mean())
+            z.append(Z.mean())
+            eb.append(E[boot[s]].mean(1) / L.mean())
+            zb.append(Z[boot[s]].mean(1))
+        ratio_b = np.sqrt(np.mean(eb, 0))
+        raw = raw_groups[key]
+        out.append({**dict(zip(by, key)), "n_fields": len(e2), "n_redraws": int(np.median([n_red[s] for s in seeds])),
+                    "n_targets": int(raw.groupby("seed").source_id.nunique().median()),
+                    "sd_actual_uas": float(np.sqrt(raw.e2.mean())), "sd_laplace_uas": float(np.sqrt(raw.l2.mean())),
+                    "ratio": float(np.sqrt(np.mean(e2))), "ratio_err": float(ratio_b.std(ddof=1)),
+                    "ratio_lo": float(np.quantile(ratio_b, 0.025)), "ratio_hi": float(np.quantile(ratio_b, 0.975)),
+                    "mean_z": float(np.mean(z)), "mean_z_err": float(np.mean(zb, 0).std(ddof=1)),
+                    "radius_deg": float(raw.radius_deg.mean()),
+                    **({"bin_deg": float(raw.bin_deg.mean())} if "bin_deg" in raw else {})})
+    return pd.DataFrame(out)
+
+
+def verdict(value, err, tol: float = 0.10, target: float = 1.0) -> str:
+    """"yes" if every ``value`` is within ``tol`` of ``target`` with two of its standard
+    errors to spare (|value - target| + 2 err <= tol: 10 % *shown*), "no" if one is more than
+    ``tol`` away by more than two standard errors, else "inconclusive"."""
+    off = np.abs(np.asarray(value, float) - target)
+    err = np.asarray(err, float)
+    if np.any(off - 2 * err > tol):
+        return "no"
+    return "yes" if np.all(off + 2 * err <= tol) else "inconclusive"
+
+
+def ratio_error_per_redraw(cov_bin) -> float:
+    """The standard error of :func:`redraw_summary`'s ``ratio`` for one field and one
+    redraw, from the joint covariance ``cov_bin`` (n, n) of the bin's target errors (one
+    axis): ``sqrt(tr(C^2) / 2) / tr(C)`` (``1/sqrt(2)`` when one frame error moves every
+    target of the bin together, ``1/sqrt(2 n)`` when they are independent); divide by
+    ``sqrt(K F)`` for K redraws of F such fields."""
+    c = np.asarray(cov_bin, float)
+    return float(np.sqrt(np.sum(c * c) / 2.0) / np.trace(c))

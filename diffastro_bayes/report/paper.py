@@ -11,6 +11,7 @@ import xarray as xr
 
 from diffastro_bayes import cards, errors, io, simulate
 from diffastro_bayes.analysis import diagnostics, forecast
+from diffastro_bayes.analysis import target_study as ts
 from diffastro_bayes.errors import ReportError
 from diffastro_bayes.infer import fit
 from diffastro_bayes.io.atomic import make_output_dir, write_csv, write_text
@@ -40,7 +41,7 @@ sd does not depend on the number of draws; the files stay small)."""
 _TARGET_PRIORS = {"cal": {"family": "flat"}, "pm": {"population": False}}
 TARGET_TESTS = {"card": "default", "overrides": {"targets": {"gmag": 13.0}, "priors": _TARGET_PRIORS},
                 "scales": (0.5, 1.0, 2.0, 4.0), "seeds_noise": range(1), "seeds_distance": range(41),
-                "n_targets": 50, "n_bins": 5}
+                "n_targets": 50, "n_bins": 5, "seeds_redraw": (0, 6), "n_redraws": 100}
 """The paper's two target tests (:func:`report.targets.run_target_tests`): the default card
 with a flat calibration prior, G = 13 targets on a line along scan to 0.24 deg, held out;
 (a) 4 noise scales x 1 seed (the same noise, scaled), (b) 41 seeds x 50 targets in 5
@@ -53,7 +54,7 @@ QUICK_TARGET_TESTS = {"card": "default", "overrides": {"scan": {"n_transits": 4,
                                                        "scenario": {"gmag_max": 14.0}, "targets": {"gmag": 13.0},
                                                        "priors": _TARGET_PRIORS},
                       "scales": (0.5, 1.0, 2.0), "seeds_noise": range(1), "seeds_distance": range(2), "n_targets": 20,
-                      "n_bins": 2}
+                      "n_bins": 2, "seeds_redraw": (0,), "n_redraws": 4}
 """``--quick``: the target tests on the tiny field (4 transits x 4 columns, G < 14), 20 targets."""
 
 
@@ -250,10 +251,12 @@ def target_findings(tt: dict, tol: float = 0.10) -> pd.DataFrame:
     output ``tt``: (a) sd proportional to the input noise (slope > 5 of its sd, intercept
     within 3 sd of 0, per axis); (b) sd growing with the distance (slope > 2 of its
     seed-clustered sd), and the Laplace sd within ``tol`` of the actual scatter in every
-    distance bin: the rms error over the rms sd (``ratio``) and the sd of error / sd
-    (``z_sd``) both within ``tol`` of 1 within their uncertainties: "no" if one is more than
-    ``tol`` + 2 of its standard errors from 1, else "yes" if every one is known to
-    ``tol / 2``, else "inconclusive"."""
+    distance bin (:func:`target_study.verdict`: "yes" only if every bin is within ``tol`` of 1
+    with two standard errors to spare, "no" if one is more than ``tol`` off by more than two).
+    The decision is the fixed-field check ``tt["redraw"]`` where it was run (each field's
+    scatter of the actual errors over noise redraws against its own Laplace sd, bootstrap
+    errors); without it, the seed study's ``ratio`` and ``z_sd`` (each ~one frame error per
+    seed: 41 seeds know them to only 8-30 %)."""
     f = tt["fits"]
     a = f[f.test == "a: noise scale"]
     b = f[f.test == "b: distance, seed-clustered errors"]
@@ -276,21 +279,30 @@ def target_findings(tt: dict, tol: float = 0.10) -> pd.DataFrame:
                                            f"chi2/dof {r.chi2_dof:.2g}" for r in b.itertuples()),
                  "criterion": "slope > 2 sd (seed-clustered errors) in AL and AC",
                  "reproduced": "yes" if grow and all(grow.values()) else ("partly" if any(grow.values()) else "no")})
-    err = pd.concat([d.ratio_err, d.z_sd_err])
-    off = (pd.concat([d.ratio, d.z_sd]) - 1).abs()
-    known = err <= tol / 2
-    verdict = "no" if (off > tol + 2 * err).any() else ("yes" if known.all() else "inconclusive")
     per_axis = d.sort_values("radius_deg").groupby("axis")
+    seeds_text = "rms actual error / rms Laplace sd per distance bin over seeds: " + "; ".join(
+        f"{_AX[ax]} " + ", ".join(f"{r.ratio:.2f} ± {r.ratio_err:.2f}" for r in g.itertuples())
+        for ax, g in per_axis) + ". sd of error / Laplace sd: " + "; ".join(
+        f"{_AX[ax]} " + ", ".join(f"{r.z_sd:.2f} ± {r.z_sd_err:.2f}" for r in g.itertuples()) for ax, g in per_axis)
+    rd = tt.get("redraw")
+    if rd is not None and len(rd):
+        # the decision: each field's scatter over noise redraws against its own (fixed) Laplace sd
+        verdict = ts.verdict(rd.ratio, rd.ratio_err, tol)
+        text = (f"scatter of the actual errors over {int(rd.n_redraws.iloc[0])} noise redraws at "
+                f"{int(rd.n_fields.iloc[0])} fixed fields / Laplace sd, per distance bin (± bootstrap se): " + "; ".join(
+                    f"{_AX[ax]} " + ", ".join(f"{r.ratio:.3f} ± {r.ratio_err:.3f}" for r in g.itertuples())
+                    for ax, g in rd.sort_values("bin_deg").groupby("axis"))
+                + ". Mean error / sd (bias): " + "; ".join(
+                    f"{_AX[ax]} " + ", ".join(f"{r.mean_z:+.2f}" for r in g.itertuples())
+                    for ax, g in rd.sort_values("bin_deg").groupby("axis")) + ". Over seeds: " + seeds_text)
+        crit = (f"at fixed fields, every bin within {tol:.0%} of 1 with two bootstrap standard errors to spare "
+                f"(|ratio - 1| + 2 se <= {tol:.2f}); no: one bin more than {tol:.0%} off by more than 2 se")
+    else:
+        verdict = ts.verdict(pd.concat([d.ratio, d.z_sd]), pd.concat([d.ratio_err, d.z_sd_err]), tol)
+        text = seeds_text
+        crit = f"ratio and z_sd within {tol:.0%} of 1 in every bin with two standard errors to spare"
     rows.append({"finding": "target positions: the Laplace sd predicts the actual scatter (issue 14)",
-                 "paper": "(not in the paper)",
-                 "this package": "rms actual error / rms Laplace sd per distance bin: " + "; ".join(
-                     f"{_AX[ax]} " + ", ".join(f"{r.ratio:.2f} ± {r.ratio_err:.2f}" for r in g.itertuples())
-                     for ax, g in per_axis) + ". sd of error / Laplace sd: " + "; ".join(
-                     f"{_AX[ax]} " + ", ".join(f"{r.z_sd:.2f} ± {r.z_sd_err:.2f}" for r in g.itertuples())
-                     for ax, g in per_axis),
-                 "criterion": f"both within {tol:.0%} of 1 in every bin, within 2 standard errors (each known to "
-                              f"±{tol / 2:.0%})",
-                 "reproduced": verdict})
+                 "paper": "(not in the paper)", "this package": text, "criterion": crit, "reproduced": verdict})
     return pd.DataFrame(rows)
 
 
@@ -311,31 +323,45 @@ def _target_tests(out, quick, ov_user, log):
     card = cards.load_card(spec["card"], _deep_merge(spec["overrides"], ov_user) or None)
     tt = run_target_tests(card, out, scales=spec["scales"], seeds_noise=spec["seeds_noise"],
                           seeds_distance=spec["seeds_distance"], n_targets=spec["n_targets"], n_bins=spec["n_bins"],
+                          seeds_redraw=spec["seeds_redraw"], n_redraws=spec["n_redraws"],
                           log=log or (lambda *_: None))
     size = (f"card `{spec['card']}` with " + ", ".join(f"{k}={v}" for k, v in _dotted(spec["overrides"]))
             + f"; {spec['n_targets']} targets on a line along scan to 0.24 deg, held out; (a) noise scales "
             f"{list(spec['scales'])} x {len(spec['seeds_noise'])} seed(s), (b) {len(spec['seeds_distance'])} seeds in "
-            f"{spec['n_bins']} distance bins")
+            f"{spec['n_bins']} distance bins, (c) {len(spec['seeds_redraw'])} fixed field(s) (seeds "
+            f"{list(spec['seeds_redraw'])}) x {spec['n_redraws']} noise redraws")
     cols = ["noise_scale", "axis", "n", "sd_actual_uas", "sd_laplace_uas", "ratio", "ratio_err"]
     dcols = ["bin_deg", "axis", "n", "n_seeds", "sd_actual_uas", "sd_actual_err_seeds_uas", "sd_laplace_uas",
              "sd_own_uas", "sd_frame_uas", "ratio", "ratio_err", "z_sd", "z_sd_err"]
+    rcols = ["bin_deg", "axis", "n_fields", "n_redraws", "n_targets", "sd_actual_uas", "sd_laplace_uas", "ratio",
+             "ratio_err", "ratio_lo", "ratio_hi", "mean_z", "mean_z_err"]
     d = tt["distance"].copy()
     d["bin_deg"] = d["radius_deg"]
     def fmt(df):
         return df.map(lambda v: _fmt(v, ".3g") if isinstance(v, float) else v)
 
     fits = tt["fits"][["test", "axis", "slope", "slope_err", "intercept", "intercept_err", "chi2_dof", "n"]]
+    redraw_md, redraw_html = "", []
+    if "redraw" in tt:
+        rd = fmt(tt["redraw"].sort_values(["axis", "bin_deg"])[rcols])
+        redraw_md = ("\n\n### (c) the Laplace sd against the scatter of the actual errors, at fixed fields\n\n"
+                     "ratio = sqrt(mean over the fields of the mean squared actual error over the redraws / the mean "
+                     "squared Laplace sd), per distance bin; ratio_err, ratio_lo..ratio_hi: bootstrap over the redraws "
+                     "(sd; 2.5..97.5 %); mean_z: mean error / sd (bias).\n\n" + _md_table(rd))
+        redraw_html = ["<h3>(c) the Laplace sd against the scatter of the actual errors, at fixed fields</h3>",
+                       rd.to_html(index=False, border=0, escape=True)]
     md = ("\n## Target stars: the paper's two tests\n\n" + size + ". sd = rms of the actual errors against the "
           "truth in the fit's gauge; Laplace = rms of the predicted sd (own noise + frame); slopes in µas per unit "
           "noise scale and µas/deg (README \"The paper's two target tests\").\n\n### Slopes\n\n"
           + _md_table(fmt(fits)) + "\n\n### (a) input noise\n\n" + _md_table(fmt(tt["noise"][cols]))
           + "\n\n### (b) distance from the reference centroid\n\n" + _md_table(fmt(d[dcols].rename(
-              columns={"bin_deg": "radius_deg"}))) + "\n\n![fig_targets.png](fig_targets.png)\n")
+              columns={"bin_deg": "radius_deg"}))) + redraw_md + "\n\n![fig_targets.png](fig_targets.png)\n")
     html = ["<h2>Target stars: the paper's two tests</h2>", f"<p>{size}.</p>",
-            fmt(fits).to_html(index=False, border=0, escape=True),
+            fmt(fits).to_html(index=False, border=0, escape=True), *redraw_html,
             ("<figure><img src='fig_targets.png' alt='fig_targets.png'><figcaption>sd of reconstructed target "
              "positions against the input noise scale (a) and the distance from the reference centroid (b): actual "
-             "errors and the Laplace prediction.</figcaption></figure>")]
+             "errors and the Laplace prediction; (c) the scatter of the actual errors over noise redraws at fixed "
+             "fields over the Laplace sd, per distance bin.</figcaption></figure>")]
     return target_findings(tt), md, html
 
 

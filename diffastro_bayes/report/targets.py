@@ -12,14 +12,22 @@ _LABEL = {"eta0": "AL (eta0)", "zeta0": "AC (zeta0)"}
 
 
 def figure_target_tests(noise: pd.DataFrame, distance: pd.DataFrame, fits_noise: pd.DataFrame | None = None,
-                        fits_distance: pd.DataFrame | None = None):
+                        fits_distance: pd.DataFrame | None = None, redraw: pd.DataFrame | None = None,
+                        redraw_fields: pd.DataFrame | None = None, tol: float = 0.10):
     """Two panels: the sd of the reconstructed target positions against the input noise
     scale (a) and against the distance from the reference stars' centroid (b): the actual
     errors' scatter over seeds (points with their standard errors), the Laplace prediction
     (open circles; dotted: the frame's part alone) and the fitted straight lines.
     ``noise``, ``distance``: :func:`target_study.summarise` tables (columns ``axis`` and
-    ``noise_scale``, resp. ``radius_deg``)."""
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    ``noise_scale``, resp. ``radius_deg``).  With ``redraw`` (a
+    :func:`target_study.redraw_summary` table per distance bin and axis) a third panel (c):
+    the scatter of the actual errors over noise redraws at fixed fields over the Laplace sd,
+    per bin, with two bootstrap standard errors and the +-``tol`` band; ``redraw_fields``
+    (the same per field) adds each field's ratio as small markers."""
+    fig, axes = plt.subplots(1, 3 if redraw is not None else 2, figsize=(16 if redraw is not None else 11, 4.2),
+                             constrained_layout=True)
+    if redraw is not None:
+        _ratio_panel(axes[2], redraw, redraw_fields, tol)
     for ax, df, x, fits, xlabel, title in (
             (axes[0], noise, "noise_scale", fits_noise, "input noise scale (x Table 1 sigma)", "(a) input noise"),
             (axes[1], distance, "radius_deg", fits_distance, "distance from the reference centroid [deg]",
@@ -45,13 +53,38 @@ def figure_target_tests(noise: pd.DataFrame, distance: pd.DataFrame, fits_noise:
     return fig
 
 
+def _ratio_panel(ax, redraw: pd.DataFrame, fields: pd.DataFrame | None, tol: float):
+    ax.axhspan(1 - tol, 1 + tol, color="0.9", label=f"±{tol:.0%}")
+    ax.axhline(1.0, color="0.5", lw=0.8)
+    dx = 0.002 * float(redraw.bin_deg.max())
+    for j, (axis, g) in enumerate(redraw.groupby("axis")):
+        g = g.sort_values("bin_deg")
+        c = _COLOR.get(axis, "k")
+        off = (j - 0.5) * 2 * dx
+        ax.errorbar(g.bin_deg + off, g.ratio, yerr=2 * g.ratio_err, fmt="s", color=c, ms=5, capsize=3,
+                    label=f"{_LABEL.get(axis, axis)} ({int(g.n_fields.iloc[0])} fields x {int(g.n_redraws.iloc[0])} "
+                          "redraws; ±2 se)")
+        if fields is not None:
+            for _, h in fields[fields.axis == axis].groupby("seed"):
+                ax.plot(h.bin_deg + off, h.ratio, ".", color=c, ms=3, alpha=0.6)
+    ax.set_xlabel("distance from the reference centroid [deg]")
+    ax.set_ylabel("rms actual error / rms Laplace sd")
+    ax.set_title("(c) Laplace sd vs the scatter of actual errors")
+    ax.grid(True, color="0.92", lw=0.5)
+    ax.legend(fontsize=7)
+
+
 def run_target_tests(card: dict, out, *, scales=(0.5, 1.0, 2.0, 4.0), seeds_noise=range(4), seeds_distance=range(10),
-                     n_targets: int = 25, radius_max_deg: float = 0.24, n_bins: int = 5, mode=None, log=print) -> dict:
+                     n_targets: int = 25, radius_max_deg: float = 0.24, n_bins: int = 5, mode=None, log=print,
+                     seeds_redraw=(), n_redraws: int = 0) -> dict:
     """Run both tests for ``card`` (targets on a line along scan to ``radius_max_deg``; the
     card's ``targets.gmag``), write ``target_tests_noise.csv``, ``target_tests_distance.csv``
     (and its rows, ``target_tests_distance_rows.csv``),
     ``target_tests_slopes.csv`` and ``fig_targets.png`` into the folder ``out``; returns the
-    summary tables and fits."""
+    summary tables and fits.  With ``n_redraws`` also the Laplace check at the fixed fields
+    ``seeds_redraw`` (:func:`target_study.redraw_study`): ``target_tests_redraw.csv`` (per
+    distance bin and axis), ``target_tests_redraw_fields.csv`` (per field too) and
+    ``target_tests_redraw_rows.csv``; returned as ``redraw`` and ``redraw_fields``."""
     from pathlib import Path
 
     from diffastro_bayes import cards, io
@@ -72,5 +105,15 @@ def run_target_tests(card: dict, out, *, scales=(0.5, 1.0, 2.0, 4.0), seeds_nois
     io.write_csv(out / "target_tests_noise.csv", a)
     io.write_csv(out / "target_tests_distance.csv", b)
     io.write_csv(out / "target_tests_slopes.csv", fits)
-    save_figure(figure_target_tests(a, b, fa, fb), out / "fig_targets.png")
-    return {"noise": a, "distance": b, "fits": fits}
+    result = {"noise": a, "distance": b, "fits": fits}
+    if n_redraws and len(list(seeds_redraw)):
+        log(f"target tests: (c) {len(list(seeds_redraw))} fixed fields x {n_redraws} noise redraws")
+        rr = ts.redraw_study(card, seeds_redraw, n_redraws, n_targets, radius_max_deg, n_bins, mode, log=log)
+        io.write_csv(out / "target_tests_redraw_rows.csv", rr)
+        result["redraw"] = ts.redraw_summary(rr)
+        result["redraw_fields"] = ts.redraw_summary(rr, ("seed", "distance_bin", "axis"))
+        io.write_csv(out / "target_tests_redraw.csv", result["redraw"])
+        io.write_csv(out / "target_tests_redraw_fields.csv", result["redraw_fields"])
+    save_figure(figure_target_tests(a, b, fa, fb, result.get("redraw"), result.get("redraw_fields")),
+                out / "fig_targets.png")
+    return result

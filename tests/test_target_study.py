@@ -112,6 +112,34 @@ def test_paper_target_tests(tmp_path):
         assert g.sd_frame_uas.iloc[-1] > g.sd_frame_uas.iloc[0]
     assert target_findings(r).iloc[2]["reproduced"] != "no"
 
+@pytest.mark.slow
+def test_laplace_sd_matches_the_scatter_of_actual_errors_per_distance_bin():
+    """The fixed-field check of ``diffastro paper`` (c) at a reduced size: the tiny field
+    (4 transits x 4 columns, G < 14) with the study's priors (flat calibration prior, 1000
+    mas/yr pm), 20 G = 13 targets on the line to 0.24 deg in 5 distance bins, fields (seeds)
+    0 and 1, 60 noise redraws each; the frame and the targets solved again for every redraw.
+    Power: the bootstrap se of the ratio is ~4 % per bin here (4 targets a bin; their frame
+    error is shared), so this size cannot *show* 10 % (that needs se <= ~2.5 %: the full-size
+    run in the README) but it refutes a Laplace sd 20 % off in any bin.  Asserted: the verdict
+    is not "no" (no bin more than 10 % off by more than 2 se), at that power.
+    ``pytest -m slow tests/test_target_study.py -s -k scatter_of_actual`` (~6 min under load)."""
+    import pandas as pd
+
+    from diffastro_bayes.report.paper import TARGET_TESTS
+
+    d = {k: dict(v) for k, v in TINY.items()}
+    card = cards.card_from_dict({**d, "priors": TARGET_TESTS["overrides"]["priors"], "targets": {"gmag": 13.0}})
+    rows = ts.redraw_study(card, seeds=(0, 1), n_redraws=60, n_targets=20, n_bins=5)
+    s = ts.redraw_summary(rows)
+    with pd.option_context("display.width", 200, "display.max_columns", 30):
+        print("\n" + s.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+        print(ts.redraw_summary(rows, ("seed", "distance_bin", "axis"))[
+            ["seed", "distance_bin", "axis", "ratio", "ratio_err", "mean_z", "mean_z_err"]].to_string(index=False))
+    assert len(s) == 10 and s.n_fields.eq(2).all() and s.n_redraws.eq(60).all()
+    assert s.ratio_err.max() < 0.06  # the power stated above
+    assert ts.verdict(s.ratio, s.ratio_err) != "no"
+
+
 def _synthetic_study(rng, n_seeds, inflate=1.0):
     """Study tables from errors drawn with a known sd (sd = 10 + 20 r uas, r in deg), the
     Laplace sd stated as that sd and the actual errors ``inflate`` times wider."""

@@ -183,25 +183,33 @@ def redraw_noise(sim, rng: np.random.Generator):
 
 def redraw_study(card: dict, seeds=range(2), n_redraws: int = 100, n_targets: int = 50,
                  radius_max_deg: float = 0.24, n_bins: int = 5, mode=None, rng_seed: int = 0,
-                 log=None) -> pd.DataFrame:
+                 log=None, first_redraw: int = 0) -> pd.DataFrame:
     """The Laplace check at fixed fields: for each seed (a field: stars, calibration,
     truth) ``n_redraws`` noise redraws (:func:`redraw_noise`), the frame and the targets
     (on a line along scan to ``radius_max_deg``) solved again each time (``solve_map`` and
     the target fit: nothing of the Laplace goes into the errors).  :func:`collect` rows
     with a ``redraw`` column, binned (:func:`bin_distances`, on each target's mean radius
-    over the redraws).  ``log(str)`` is called after every field."""
+    over the redraws).  Redraw ``k`` of field ``seed`` draws its noise from
+    ``default_rng([rng_seed, seed, k])``: runs in pieces (``first_redraw``) give the same
+    rows as one run.  ``log(str)`` is called after every field."""
     card = cards.override(card, {"targets.n": n_targets, "targets.pattern": "line",
                                  "targets.radius_max_deg": radius_max_deg})
-    rng = np.random.default_rng(rng_seed)
     rows = []
     for seed in seeds:
         sim = simulate.simulate(card, seed=int(seed))
-        for k in range(n_redraws):
+        for k in range(first_redraw, first_redraw + n_redraws):
+            rng = np.random.default_rng([int(rng_seed), int(seed), k])
             r = targets.map_targets(redraw_noise(sim, rng), card, mode)
             rows.append(_rows(r, seed=int(seed), redraw=k))
         if log is not None:
             log(f"redraw study: seed {seed} done ({n_redraws} noise redraws)")
-    df = pd.concat(rows, ignore_index=True)
+    return bin_redraws(pd.concat(rows, ignore_index=True), n_bins)
+
+
+def bin_redraws(df: pd.DataFrame, n_bins: int = 5) -> pd.DataFrame:
+    """:func:`bin_distances` of :func:`redraw_study` rows, on each target's mean radius over
+    its redraws (a target stays in one bin)."""
+    df = df.copy()
     df["radius_deg"] = df.groupby(["seed", "source_id"]).radius_deg.transform("mean")
     return bin_distances(df, n_bins)
 

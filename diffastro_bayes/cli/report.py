@@ -20,8 +20,8 @@ REPORT_FILES = ("stability.csv", "fig3_field.png", "fig4_effects.png", "fig5_std
 PAPER_FILES = REPORT_FILES + ("paper.md", "paper_findings.csv", "paper_runs.csv", "forecast_vs_fit.csv",
                               "fig_forecast.png", "paper_plate_coordinates.csv",
                               "target_tests_noise.csv", "target_tests_distance.csv", "target_tests_distance_rows.csv",
-                              "target_tests_slopes.csv",
-                              "fig_targets.png")
+                              "target_tests_slopes.csv", "target_tests_redraw.csv", "target_tests_redraw_fields.csv",
+                              "target_tests_redraw_rows.csv", "fig_targets.png")
 """What ``diffastro paper`` writes into --out (and ``fits/<card>.nc``)."""
 
 

@@ -53,10 +53,17 @@ def figure_target_tests(noise: pd.DataFrame, distance: pd.DataFrame, fits_noise:
     return fig
 
 
+def figure_laplace_check(redraw: pd.DataFrame, fields: pd.DataFrame | None = None, tol: float = 0.10):
+    """Panel (c) of :func:`figure_target_tests` alone (the README's figure of the check)."""
+    fig, ax = plt.subplots(figsize=(6.5, 4.2), constrained_layout=True)
+    _ratio_panel(ax, redraw, fields, tol)
+    return fig
+
+
 def _ratio_panel(ax, redraw: pd.DataFrame, fields: pd.DataFrame | None, tol: float):
     ax.axhspan(1 - tol, 1 + tol, color="0.9", label=f"±{tol:.0%}")
     ax.axhline(1.0, color="0.5", lw=0.8)
-    dx = 0.002 * float(redraw.bin_deg.max())
+    dx = 0.01 * float(redraw.bin_deg.max())
     for j, (axis, g) in enumerate(redraw.groupby("axis")):
         g = g.sort_values("bin_deg")
         c = _COLOR.get(axis, "k")
@@ -65,8 +72,9 @@ def _ratio_panel(ax, redraw: pd.DataFrame, fields: pd.DataFrame | None, tol: flo
                     label=f"{_LABEL.get(axis, axis)} ({int(g.n_fields.iloc[0])} fields x {int(g.n_redraws.iloc[0])} "
                           "redraws; ±2 se)")
         if fields is not None:
-            for _, h in fields[fields.axis == axis].groupby("seed"):
-                ax.plot(h.bin_deg + off, h.ratio, ".", color=c, ms=3, alpha=0.6)
+            for i, (_, h) in enumerate(fields[fields.axis == axis].groupby("seed")):
+                ax.plot(h.bin_deg + 2 * off, h.ratio, ".", color=c, ms=4, alpha=0.6,
+                        label="each field" if i == 0 else None)
     ax.set_xlabel("distance from the reference centroid [deg]")
     ax.set_ylabel("rms actual error / rms Laplace sd")
     ax.set_title("(c) Laplace sd vs the scatter of actual errors")

@@ -39,20 +39,22 @@ sd does not depend on the number of draws; the files stay small)."""
 # the target tests keep the 1000 mas/yr pm prior they were measured with (the default card's
 # is the population since issue 12: priors.pm.population)
 _TARGET_PRIORS = {"cal": {"family": "flat"}, "pm": {"population": False}}
-TARGET_TESTS = {"card": "default", "overrides": {"targets": {"gmag": 13.0}, "priors": _TARGET_PRIORS},
+TARGET_TESTS = {"card": "default", "overrides": {"targets": {"gmag": 13.0}, "priors": _TARGET_PRIORS,
+                                                 "observations": {"model": "all_2d"}},
                 "scales": (0.5, 1.0, 2.0, 4.0), "seeds_noise": range(1), "seeds_distance": range(41),
                 "n_targets": 50, "n_bins": 5, "seeds_redraw": (0, 6), "n_redraws": 100}
 """The paper's two target tests (:func:`report.targets.run_target_tests`): the default card
 with a flat calibration prior, G = 13 targets on a line along scan to 0.24 deg, held out;
 (a) 4 noise scales x 1 seed (the same noise, scaled), (b) 41 seeds x 50 targets in 5
-distance bins (README "The paper's two target tests").  The flat calibration prior: in about
+distance bins, (c) the Laplace check at fixed fields: ``seeds_redraw`` x ``n_redraws`` noise
+redraws (README "The paper's two target tests").  The flat calibration prior: in about
 a third of the seeds a frame direction that the data barely determine is left free by the
 gauge; the default card's normal 2 mas prior then pulls the MAP along it, away from the truth by up to 3.6 Laplace sd for targets on the line (seed 6,
 ``tests/test_targets.py::test_frame_part_of_target_errors_against_the_laplace``)."""
 
 QUICK_TARGET_TESTS = {"card": "default", "overrides": {"scan": {"n_transits": 4, "n_columns": 4},
                                                        "scenario": {"gmag_max": 14.0}, "targets": {"gmag": 13.0},
-                                                       "priors": _TARGET_PRIORS},
+                                                       "priors": _TARGET_PRIORS, "observations": {"model": "all_2d"}},
                       "scales": (0.5, 1.0, 2.0), "seeds_noise": range(1), "seeds_distance": range(2), "n_targets": 20,
                       "n_bins": 2, "seeds_redraw": (0,), "n_redraws": 4}
 """``--quick``: the target tests on the tiny field (4 transits x 4 columns, G < 14), 20 targets."""

@@ -79,14 +79,15 @@ def test_redraw_noise_refuses_outliers(tiny_sim):
 def test_paper_target_tests(tmp_path):
     """The target tests at the size ``diffastro paper`` runs them (``report.paper.TARGET_TESTS``:
     the default card, 50 targets of G = 13 on a line along scan to 0.24 deg, held out;
-    (a) 4 noise scales, one seed (the same noise, scaled), (b) 41 seeds in 5 distance bins).
+    (a) 4 noise scales, one seed (the same noise, scaled), (b) 41 seeds in 5 distance bins,
+    (c) the fixed-field Laplace check, ``seeds_redraw`` x ``n_redraws`` noise redraws).
     The sd grows with the noise scale with a significant slope (> 5 of its sd) and an
     intercept within 3 sd of 0 (a direct proportionality); the Laplace sd's frame part is
     larger in the outermost distance bin than in the innermost (seeds without a weak frame
     mode, ``target_study.weak_frame_seeds``); the Laplace sd against the
-    actual scatter per bin is not refuted at 10 % (``report.paper.target_findings``).  ``pytest -m slow
+    actual scatter per bin (c) is not refuted at 10 % (``report.paper.target_findings``).  ``pytest -m slow
     tests/test_target_study.py -s -k paper`` (``DIFFASTRO_TARGET_TESTS_OUT=DIR`` keeps the
-    tables and the figure; ~30 min on 2 cores under load)."""
+    tables and the figure; ~30 min for (a) and (b) and ~15 s per redraw of (c) on 2 cores under load)."""
     import pandas as pd
 
     from diffastro_bayes.report.paper import TARGET_TESTS as S
@@ -96,9 +97,10 @@ def test_paper_target_tests(tmp_path):
     out = os.environ.get("DIFFASTRO_TARGET_TESTS_OUT", str(tmp_path))
     card = cards.load_card(S["card"], S["overrides"])
     r = run_target_tests(card, out, scales=S["scales"], seeds_noise=S["seeds_noise"],
-                         seeds_distance=S["seeds_distance"], n_targets=S["n_targets"], n_bins=S["n_bins"])
+                         seeds_distance=S["seeds_distance"], n_targets=S["n_targets"], n_bins=S["n_bins"],
+                         seeds_redraw=S["seeds_redraw"], n_redraws=S["n_redraws"])
     with pd.option_context("display.width", 200, "display.max_columns", 30):
-        for k in ("noise", "distance", "fits"):
+        for k in ("noise", "distance", "fits", "redraw"):
             print(f"\n{k}:\n{r[k].to_string(index=False, float_format=lambda v: f'{v:.4g}')}")
     f = r["fits"]
     for _, row in f[f.test == "a: noise scale"].iterrows():
@@ -208,8 +210,8 @@ def test_redraw_summary_ratio_and_its_bootstrap_error():
     closed = 1.2 * ts.ratio_error_per_redraw(cov) / np.sqrt(40 * 3)
     np.testing.assert_allclose(errs.mean(0), closed, rtol=0.25)
     assert closed > 1.8 * 1.2 / np.sqrt(2 * 40 * 3 * 10)  # what independent targets would give
-    assert set(s.columns) >= {"ratio_lo", "ratio_hi", "mean_z", "mean_z_err", "n_fields", "n_redraws", "n_targets"}
-    assert s.n_fields.eq(3).all() and s.n_redraws.eq(40).all() and s.n_targets.eq(10).all()
+    assert set(s.columns) >= {"ratio_lo", "ratio_hi", "mean_z", "mean_z_err", "n_fields", "n_redraws", "n_solves", "n_targets"}
+    assert s.n_fields.eq(3).all() and s.n_redraws.eq(40).all() and s.n_solves.eq(120).all() and s.n_targets.eq(10).all()
     np.testing.assert_allclose(ts.ratio_error_per_redraw(np.eye(10)), 1 / np.sqrt(20))
     np.testing.assert_allclose(ts.ratio_error_per_redraw(np.ones((10, 10))), 1 / np.sqrt(2))
 

@@ -185,7 +185,7 @@ def redraw_study(card: dict, seeds=range(2), n_redraws: int = 100, n_targets: in
                  radius_max_deg: float = 0.24, n_bins: int = 5, mode=None, rng_seed: int = 0,
                  log=None, first_redraw: int = 0) -> pd.DataFrame:
     """The Laplace check at fixed fields: for each seed (a field: stars, calibration,
-    truth) ``n_redraws`` noise redraws (:func:`redraw_noise`), the frame and the targets
+    truth) ``n_redraws`` noise redraws (an int, or one count per seed) (:func:`redraw_noise`), the frame and the targets
     (on a line along scan to ``radius_max_deg``) solved again each time (``solve_map`` and
     the target fit: nothing of the Laplace goes into the errors).  :func:`collect` rows
     with a ``redraw`` column, binned (:func:`bin_distances`, on each target's mean radius
@@ -194,15 +194,17 @@ def redraw_study(card: dict, seeds=range(2), n_redraws: int = 100, n_targets: in
     rows as one run.  ``log(str)`` is called after every field."""
     card = cards.override(card, {"targets.n": n_targets, "targets.pattern": "line",
                                  "targets.radius_max_deg": radius_max_deg})
+    seeds = list(seeds)
+    counts = [int(n_redraws)] * len(seeds) if np.ndim(n_redraws) == 0 else [int(n) for n in n_redraws]
     rows = []
-    for seed in seeds:
+    for seed, n in zip(seeds, counts, strict=True):
         sim = simulate.simulate(card, seed=int(seed))
-        for k in range(first_redraw, first_redraw + n_redraws):
+        for k in range(first_redraw, first_redraw + n):
             rng = np.random.default_rng([int(rng_seed), int(seed), k])
             r = targets.map_targets(redraw_noise(sim, rng), card, mode)
             rows.append(_rows(r, seed=int(seed), redraw=k))
         if log is not None:
-            log(f"redraw study: seed {seed} done ({n_redraws} noise redraws)")
+            log(f"redraw study: seed {seed} done ({n} noise redraws)")
     return bin_redraws(pd.concat(rows, ignore_index=True), n_bins)
 
 
@@ -225,7 +227,7 @@ def redraw_summary(df: pd.DataFrame, by=("distance_bin", "axis"), n_boot: int = 
     ``ratio_lo`` / ``ratio_hi``: the bootstrap's 2.5 / 97.5 % points.  Also ``mean_z``
     (mean error / sd: the bias, 0 for an unbiased MAP) with its bootstrap ``mean_z_err``,
     ``sd_actual_uas`` and ``sd_laplace_uas`` (rms over everything), ``n_fields``,
-    ``n_redraws`` (per field), ``n_targets`` (per field), ``radius_deg`` (mean), ``bin_deg``."""
+    ``n_redraws`` (per field, the median), ``n_solves`` (redraws of all fields), ``n_targets`` (per field), ``radius_deg`` (mean), ``bin_deg``."""
     by = list(by)
     d = df.assign(e2=df.error_uas**2, l2=df.sd_uas**2, z=df.error_uas / df.sd_uas)
     per = d.groupby(list(dict.fromkeys([*by, "seed", "redraw"])))[["e2", "l2", "z"]].mean().reset_index()
@@ -248,7 +250,9 @@ def redraw_summary(df: pd.DataFrame, by=("distance_bin", "axis"), n_boot: int = 
             zb.append(Z[boot[s]].mean(1))
         ratio_b = np.sqrt(np.mean(eb, 0))
         raw = raw_groups[key]
-        out.append({**dict(zip(by, key)), "n_fields": len(e2), "n_redraws": int(np.median([n_red[s] for s in seeds])),
+        present = sorted(g.seed.unique())
+        out.append({**dict(zip(by, key)), "n_fields": len(e2), "n_redraws": int(np.median([n_red[s] for s in present])),
+                    "n_solves": int(sum(n_red[s] for s in present)),
                     "n_targets": int(raw.groupby("seed").source_id.nunique().median()),
                     "sd_actual_uas": float(np.sqrt(raw.e2.mean())), "sd_laplace_uas": float(np.sqrt(raw.l2.mean())),
                     "ratio": float(np.sqrt(np.mean(e2))), "ratio_err": float(ratio_b.std(ddof=1)),

@@ -42,12 +42,14 @@ _TARGET_PRIORS = {"cal": {"family": "flat"}, "pm": {"population": False}}
 TARGET_TESTS = {"card": "default", "overrides": {"targets": {"gmag": 13.0}, "priors": _TARGET_PRIORS,
                                                  "observations": {"model": "all_2d"}},
                 "scales": (0.5, 1.0, 2.0, 4.0), "seeds_noise": range(1), "seeds_distance": range(41),
-                "n_targets": 50, "n_bins": 5, "seeds_redraw": (0, 6), "n_redraws": 100}
+                "n_targets": 50, "n_bins": 5, "seeds_redraw": (0, 6), "n_redraws": (140, 204)}
 """The paper's two target tests (:func:`report.targets.run_target_tests`): the default card
 with a flat calibration prior, G = 13 targets on a line along scan to 0.24 deg, held out;
 (a) 4 noise scales x 1 seed (the same noise, scaled), (b) 41 seeds x 50 targets in 5
-distance bins, (c) the Laplace check at fixed fields: ``seeds_redraw`` x ``n_redraws`` noise
-redraws (README "The paper's two target tests").  The flat calibration prior: in about
+distance bins, (c) the Laplace check at fixed fields: ``n_redraws`` noise redraws of each of
+the fields ``seeds_redraw`` (seed 0: a well-determined frame; seed 6: one with a weak frame
+direction, ~90 % of the targets' variance), the size behind the README's figures
+(README "The paper's two target tests").  The flat calibration prior: in about
 a third of the seeds a frame direction that the data barely determine is left free by the
 gauge; the default card's normal 2 mas prior then pulls the MAP along it, away from the truth by up to 3.6 Laplace sd for targets on the line (seed 6,
 ``tests/test_targets.py::test_frame_part_of_target_errors_against_the_laplace``)."""
@@ -290,7 +292,7 @@ def target_findings(tt: dict, tol: float = 0.10) -> pd.DataFrame:
     if rd is not None and len(rd):
         # the decision: each field's scatter over noise redraws against its own (fixed) Laplace sd
         verdict = ts.verdict(rd.ratio, rd.ratio_err, tol)
-        text = (f"scatter of the actual errors over {int(rd.n_redraws.iloc[0])} noise redraws at "
+        text = (f"scatter of the actual errors over {int(rd.n_solves.iloc[0])} noise redraws at "
                 f"{int(rd.n_fields.iloc[0])} fixed fields / Laplace sd, per distance bin (± bootstrap se): " + "; ".join(
                     f"{_AX[ax]} " + ", ".join(f"{r.ratio:.3f} ± {r.ratio_err:.3f}" for r in g.itertuples())
                     for ax, g in rd.sort_values("bin_deg").groupby("axis"))
@@ -330,12 +332,12 @@ def _target_tests(out, quick, ov_user, log):
     size = (f"card `{spec['card']}` with " + ", ".join(f"{k}={v}" for k, v in _dotted(spec["overrides"]))
             + f"; {spec['n_targets']} targets on a line along scan to 0.24 deg, held out; (a) noise scales "
             f"{list(spec['scales'])} x {len(spec['seeds_noise'])} seed(s), (b) {len(spec['seeds_distance'])} seeds in "
-            f"{spec['n_bins']} distance bins, (c) {len(spec['seeds_redraw'])} fixed field(s) (seeds "
-            f"{list(spec['seeds_redraw'])}) x {spec['n_redraws']} noise redraws")
+            f"{spec['n_bins']} distance bins, (c) fixed field(s) (seeds {list(spec['seeds_redraw'])}) with "
+            f"{spec['n_redraws']} noise redraws")
     cols = ["noise_scale", "axis", "n", "sd_actual_uas", "sd_laplace_uas", "ratio", "ratio_err"]
     dcols = ["bin_deg", "axis", "n", "n_seeds", "sd_actual_uas", "sd_actual_err_seeds_uas", "sd_laplace_uas",
              "sd_own_uas", "sd_frame_uas", "ratio", "ratio_err", "z_sd", "z_sd_err"]
-    rcols = ["bin_deg", "axis", "n_fields", "n_redraws", "n_targets", "sd_actual_uas", "sd_laplace_uas", "ratio",
+    rcols = ["bin_deg", "axis", "n_fields", "n_solves", "n_targets", "sd_actual_uas", "sd_laplace_uas", "ratio",
              "ratio_err", "ratio_lo", "ratio_hi", "mean_z", "mean_z_err"]
     d = tt["distance"].copy()
     d["bin_deg"] = d["radius_deg"]

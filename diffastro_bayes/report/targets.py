@@ -69,12 +69,12 @@ def _ratio_panel(ax, redraw: pd.DataFrame, fields: pd.DataFrame | None, tol: flo
         c = _COLOR.get(axis, "k")
         off = (j - 0.5) * 2 * dx
         ax.errorbar(g.bin_deg + off, g.ratio, yerr=2 * g.ratio_err, fmt="s", color=c, ms=5, capsize=3,
-                    label=f"{_LABEL.get(axis, axis)} ({int(g.n_fields.iloc[0])} fields x {int(g.n_redraws.iloc[0])} "
-                          "redraws; ±2 se)")
+                    label=f"{_LABEL.get(axis, axis)} ({int(g.n_fields.iloc[0])} fields, {int(g.n_solves.iloc[0])} "
+                          "noise redraws; ±2 se)")
         if fields is not None:
             for i, (_, h) in enumerate(fields[fields.axis == axis].groupby("seed")):
                 ax.plot(h.bin_deg + 2 * off, h.ratio, ".", color=c, ms=4, alpha=0.6,
-                        label="each field" if i == 0 else None)
+                        label="each field" if i == 0 and j == 0 else None)
     ax.set_xlabel("distance from the reference centroid [deg]")
     ax.set_ylabel("rms actual error / rms Laplace sd")
     ax.set_title("(c) Laplace sd vs the scatter of actual errors")
@@ -114,8 +114,8 @@ def run_target_tests(card: dict, out, *, scales=(0.5, 1.0, 2.0, 4.0), seeds_nois
     io.write_csv(out / "target_tests_distance.csv", b)
     io.write_csv(out / "target_tests_slopes.csv", fits)
     result = {"noise": a, "distance": b, "fits": fits}
-    if n_redraws and len(list(seeds_redraw)):
-        log(f"target tests: (c) {len(list(seeds_redraw))} fixed fields x {n_redraws} noise redraws")
+    if np.any(np.asarray(n_redraws)) and len(list(seeds_redraw)):
+        log(f"target tests: (c) fixed fields {list(seeds_redraw)}, {n_redraws} noise redraws")
         rr = ts.redraw_study(card, seeds_redraw, n_redraws, n_targets, radius_max_deg, n_bins, mode, log=log)
         io.write_csv(out / "target_tests_redraw_rows.csv", rr)
         result["redraw"] = ts.redraw_summary(rr)

@@ -116,10 +116,15 @@ def test_paper_target_tests(tmp_path):
 
 @pytest.mark.slow
 def test_laplace_sd_matches_the_scatter_of_actual_errors_per_distance_bin():
-    """The fixed-field check of ``diffastro paper`` (c) at a reduced size: the tiny field
-    (4 transits x 4 columns, G < 14) with the study's priors (flat calibration prior, 1000
-    mas/yr pm), 20 G = 13 targets on the line to 0.24 deg in 5 distance bins, fields (seeds)
-    0 and 1, 60 noise redraws each; the frame and the targets solved again for every redraw.
+    """The fixed-field check of ``diffastro paper`` (c) at a reduced size: the study's card on
+    the tiny field (``report.paper.QUICK_TARGET_TESTS``: 4 transits x 4 columns, G < 14, flat
+    calibration prior, 1000 mas/yr pm prior), 20 G = 13 targets on the line to 0.24 deg in 5
+    distance bins, fields (seeds) 0 and 1, 60 noise redraws each; the frame and the targets
+    solved again for every redraw.  The weak pm prior matters: with the package default's 47
+    mas/yr (``conftest.TINY``) it, not the data, decides a target's pm on this 12 h field, and
+    at a fixed truth a prior's pull makes the MAP's scatter smaller than the posterior sd and
+    biased (innermost AL bin 0.90 +- 0.03, per-bin mean error up to +0.5 sd): this check
+    compares the Laplace sd with the noise's scatter only where the priors are weak.
     Power: the bootstrap se of the ratio is ~4 % per bin here (4 targets a bin; their frame
     error is shared), so this size cannot *show* 10 % (that needs se <= ~2.5 %: the full-size
     run in the README) but it refutes a Laplace sd 20 % off in any bin.  Asserted: the verdict
@@ -127,10 +132,9 @@ def test_laplace_sd_matches_the_scatter_of_actual_errors_per_distance_bin():
     ``pytest -m slow tests/test_target_study.py -s -k scatter_of_actual`` (~6 min under load)."""
     import pandas as pd
 
-    from diffastro_bayes.report.paper import TARGET_TESTS
+    from diffastro_bayes.report.paper import QUICK_TARGET_TESTS as Q
 
-    d = {k: dict(v) for k, v in TINY.items()}
-    card = cards.card_from_dict({**d, "priors": TARGET_TESTS["overrides"]["priors"], "targets": {"gmag": 13.0}})
+    card = cards.load_card(Q["card"], Q["overrides"])
     rows = ts.redraw_study(card, seeds=(0, 1), n_redraws=60, n_targets=20, n_bins=5)
     s = ts.redraw_summary(rows)
     with pd.option_context("display.width", 200, "display.max_columns", 30):

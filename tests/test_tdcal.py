@@ -254,32 +254,86 @@ def test_epsl7_tdcal_z_scores_over_20_seeds():
     assert 0.95 < z.std() < 1.05
 
 
-@pytest.mark.parametrize("ac_cal_prior, left", [(True, 1), (False, 2)])
-def test_a_segment_cell_with_too_few_stars_measured_ac_is_named(tiny_sim, ac_cal_prior, left):
-    """check_determined counts stars per (time segment, CCD) cell, not only per CCD: a cell of
-    segment 2 measured AC by ``left`` stars is refused, naming it (with a proper AC prior
-    segments 2.. need fit.SEGMENT_AC_MIN_STARS = 2, without it 3), though the whole CCD has
-    enough stars over both segments (the epsl7_tdcal seed-3 failure, one AC star per cell on
-    days 6 and 7, which the gauge analysis met as 23 unexplained null directions)."""
-    card = _card(TWO)
-    lay, data = fit.layout_from(tiny_sim, card), fit.data_from(tiny_sim, card)
+def _short_cell(lay, data, j, left):
+    """``data`` with the segment-2 cell that has the most stars measured in direction ``j``
+    (0 AL, 1 AC) left with measurements from ``left`` of them; and that cell's index."""
     seg, src = np.asarray(data.segment), np.asarray(data.source)
-    ccd = lay.ccd_index(data.fov, data.row, data.col)
+    cells = seg * lay.n_ccd + lay.ccd_index(data.fov, data.row, data.col)
     obs = np.array(data.observed, bool)
-    fit.check_determined(lay, data, ac_cal_prior=ac_cal_prior)  # as simulated: determined
-    # the segment-2 cell with the most AC stars: keep AC on `left` of them only
-    cells = seg * lay.n_ccd + ccd
-    n = fit.ccd_counts(lay, data, per_segment=True)[1][1]
+    n = fit.ccd_counts(lay, data, per_segment=True)[1][j]
     c = lay.n_ccd + int(np.argmax(n[lay.n_ccd:]))
     assert n[c] > 3
-    in_cell = (cells == c) & obs[:, 1]
-    keep = np.unique(src[in_cell])[:left]
-    obs[in_cell & ~np.isin(src, keep), 1] = False
-    short = data._replace(observed=obs)
-    assert fit.ccd_counts(lay, short)[1][1][c - lay.n_ccd] >= 3  # the CCD over both segments has enough
+    in_cell = (cells == c) & obs[:, j]
+    obs[in_cell & ~np.isin(src, np.unique(src[in_cell])[:left]), j] = False
+    return data._replace(observed=obs), c
+
+
+@pytest.mark.parametrize("what, ac_cal_prior, left, refused",
+                         [("AC", False, 2, True), ("AL", True, 2, True), ("AC", True, 0, False)])
+def test_a_segment_cell_with_too_few_stars_is_named(tiny_sim, what, ac_cal_prior, left, refused):
+    """check_determined counts stars per (time segment, CCD) cell, not only per CCD: a cell of
+    segment 2 measured by ``left`` < 3 stars is refused, naming it, though the whole CCD has
+    enough stars over both segments; except AC where the AC calibration is left to the priors
+    (``ac_cal_prior``): there the random walk regularises a later segment's cell as
+    ``priors.cal`` does the first's (both are in the gauge analysis' matrix, next test), so no
+    AC count is required (the epsl7_tdcal seed-3 case, one AC star per cell on days 6 and 7,
+    which the analysis without the walk met as 23 unexplained null directions)."""
+    card = _card(TWO)
+    lay, data = fit.layout_from(tiny_sim, card), fit.data_from(tiny_sim, card)
+    fit.check_determined(lay, data, ac_cal_prior=ac_cal_prior)  # as simulated: determined
+    j = ["AL", "AC"].index(what)
+    short, c = _short_cell(lay, data, j, left)
+    assert fit.ccd_counts(lay, short)[1][j][c - lay.n_ccd] >= 3  # the CCD over both segments has enough
+    if not refused:
+        fit.check_determined(lay, short, ac_cal_prior=ac_cal_prior)
+        return
     f, rem = divmod(c - lay.n_ccd, lay.n_rows * lay.n_cols)
     r, col = divmod(rem, lay.n_cols)
     with pytest.raises(fit.errors.UnderdeterminedError,
-                       match=f"1 of {2 * lay.n_ccd} .segment, CCD. cells have fewer than {left + 1} stars measured AC.*"
+                       match=f"1 of {2 * lay.n_ccd} .segment, CCD. cells have fewer than 3 stars measured {what}.*"
                              f"segment 2 {['preceding', 'following'][f]} FoV row {r + 1} AF{col + 1}: {left}"):
         fit.check_determined(lay, short, ac_cal_prior=ac_cal_prior)
+
+
+def test_the_walk_is_in_the_gauge_matrix_where_ac_calibration_is_left_to_the_prior(tiny_sim):
+    """With the AC calibration left to the priors (``ac_cal``) the gauge analysis reads the AC
+    half of the random walk as it reads segment 1's ``priors.cal``: the matrix gains exactly
+    the walk's AC Hessian (built here from ``Layout.cal_index``, ``_walk_rows``, to rounding);
+    and in two segments (tiny card, every window 2-D) the walk lifts exactly segment 2's copies
+    of the AC column modes (offset and zeta-slope per FoV and column: 2 x 2 x 4 = 16
+    directions), and a segment-2 cell measured AC by one star, which without the walk leaves
+    its 2 unseen coefficients as 2 more null directions, adds none (counted by the dense
+    eigen-decomposition, below gauge.NULL_THRESHOLD_SEGMENTED, with a gap of > 100 above)."""
+    import jax.numpy as jnp
+
+    from diffastro_bayes.solver import order as elimination
+
+    card, stars = _card(TWO), elimination.STARS
+    lay, data = fit.layout_from(tiny_sim, card), fit.data_from(tiny_sim, card)
+    idx, prior = solver.build_index(lay, data), solver.prior_vectors(card, lay)
+    ts, tg = fit.initial_guess(lay, data)
+    no_walk = prior._replace(walk_prec=0.0 * prior.walk_prec)
+
+    def matrix(d, pr):
+        r, Js, Jg = solver.linearize(lay, ts, tg, d, idx)
+        nm = solver.assemble_jit(lay, r, Js, Jg, idx, jnp.ones_like(r), order=stars)
+        return fit.gauge_matrix(lay, nm, ts, pr, stars, ac_cal=True)
+
+    walk = 0.5 * C.MAS2RAD  # the default priors.cal_walk.scale
+    assert float(prior.walk_prec) == pytest.approx(walk**-2, rel=1e-12)
+    Pw = _walk_rows(lay, walk).tocsc()[:, lay.n_src * lay.ns:]
+    Pac = Pw[Pw.shape[0] // 2:]  # the AC rows (direction 1)
+    full_w, full_0 = matrix(data, prior), matrix(data, no_walk)
+    diff = np.asarray(full_w.Gg) - np.asarray(full_0.Gg)
+    np.testing.assert_allclose(diff, (Pac.T @ Pac).toarray(), rtol=0, atol=1e-9 * walk**-2)
+    short, _ = _short_cell(lay, data, 1, 1)
+
+    def n_null(nm):  # the dense eigen-decomposition of the Jacobi-scaled Schur complement
+        rel = gauge.relative_spectrum(solver.reduce_stars(nm))
+        k = int(np.sum(rel < gauge.NULL_THRESHOLD_SEGMENTED))
+        assert rel[k] / rel[k - 1] > 100  # a clean gap at the segmented threshold
+        return k
+
+    n_full, n_short, n_short_0 = n_null(full_w), n_null(matrix(short, prior)), n_null(matrix(short, no_walk))
+    assert n_short == n_full
+    assert n_short_0 - n_short == 2 * 2 * lay.n_cols + 2

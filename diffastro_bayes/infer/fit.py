@@ -183,38 +183,30 @@ def _ccd_label(lay: Layout, ccd_rows, c) -> tuple[str, int, int]:
     return ["preceding", "following"][f], rows[r], col
 
 
-SEGMENT_AC_MIN_STARS = 2
-"""Distinct stars measured AC that every AF CCD needs within each calibration time segment
-after the first (``model.calibration_segment_days``) when short AC CCDs are otherwise left to
-``priors.cal`` (``ac_cal_prior``): segments 1.. have no prior of their own (their calibration
-hangs on the random walk, which the gauge analysis does not read), so a cell the data do not
-fix leaves null directions no candidate constraint fixes.  Measured (epsl7_tdcal, G < 15):
-seed 3 has 28 cells (days 6 and 7, AF2..AF8 of the last row, both FoVs) measured AC by one
-star (4 observations, spread 0.05 in L1(mu)) and stops with 23..25 such directions, all in
-those two segments' AC calibration and plates; seed 1 has 98 cells with two stars in every
-segment and solves.  Two is therefore a measured rule, not the 3 of a fully determined cell
-(docs/gauge.md, "Calibration in time segments")."""
-
-
 def _check_segments(lay: Layout, data: PlateData, ccd_rows, ac_cal_prior: bool) -> None:
     """:func:`check_determined` per (time segment, CCD) cell: 3 distinct stars in each direction
-    within the segment (the rule of the whole CCD); with ``ac_cal_prior`` no AC count in segment
-    0 (``priors.cal``) and :data:`SEGMENT_AC_MIN_STARS` in segments 1...  Raises
-    :class:`errors.UnderdeterminedError` naming the short cells."""
+    within the segment (the rule of the whole CCD), except AC with ``ac_cal_prior``: there no
+    cell needs any, the first segment's AC calibration being regularised by ``priors.cal`` and
+    the later ones' by the AC half of the random walk, both in the gauge analysis' matrix
+    (:func:`gauge_matrix`).  Measured: on the tiny card in two segments a segment-2 cell
+    left with 2, 1 or 0 AC stars solves with the same constraints as the full cell; on
+    epsl7_tdcal at G < 15 seed 3 (28 cells of days 6 and 7 with one AC star) stopped with 23..25
+    unexplained null directions while the walk was not in that matrix (docs/gauge.md,
+    "Calibration in time segments").  Raises :class:`errors.UnderdeterminedError` naming the
+    short cells."""
     _, stars = ccd_counts(lay, data, per_segment=True)  # (2, n_seg * n_ccd)
     for j, what in ((0, "AL"), (1, "AC")):
-        need = np.full((lay.n_seg, lay.n_ccd), 3)
         if j == 1 and ac_cal_prior:
-            need[0], need[1:] = 0, SEGMENT_AC_MIN_STARS
+            continue
         n = stars[j].reshape(lay.n_seg, lay.n_ccd)
-        bad = np.argwhere(n < need)
+        bad = np.argwhere(n < 3)
         if len(bad):
             labels = [(s, c, *_ccd_label(lay, ccd_rows, c)) for s, c in bad[:4]]
             names = "; ".join(f"segment {s + 1} {fov} FoV row {row} AF{col + 1}: {n[s, c]}"
                               for s, c, fov, row, col in labels) + ("; ..." if len(bad) > 4 else "")
             raise errors.UnderdeterminedError(
                 f"calibration block under-determined within a time segment: {len(bad)} of {n.size} (segment, CCD) "
-                f"cells have fewer than {int(need[bad[0][0], bad[0][1]])} stars measured {what} in their segment "
+                f"cells have fewer than 3 stars measured {what} in their segment "
                 f"(stars in {names}); use longer segments (model.calibration_segment_days), a fainter magnitude limit "
                 "or one segment")
 
@@ -338,12 +330,24 @@ def _ac_cal_cells(lay: Layout) -> np.ndarray:
     return g
 
 
+def _ac_walk_pairs(lay: Layout) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (a, b) within the calibration block: the same AF AC coefficient in
+    consecutive time segments (``priors.cal_walk``'s AC half; the block's order is direction,
+    segment, CCD, degree: :meth:`plate.Layout.cal_index`)."""
+    m = lay.n_ccd * 3
+    a = (lay.n_cal_one + np.arange(lay.n_seg - 1)[:, None] * m + np.arange(m)[None]).reshape(-1)
+    return a, a + m
+
+
 def gauge_matrix(lay: Layout, nm_lik, theta_s, prior, order: str = elimination.STARS, ac_cal: bool = False):
     """The normal equations the gauge analysis reads: the likelihood's (at the data-only
     start), plus the parallax prior's curvature when parallaxes are fitted (within a day
     parallax is degenerate with proper motion star by star: it is regularised by its prior,
     not by a gauge constraint, docs/gauge.md), and with ``ac_cal`` (:func:`ac_cal_by_prior`)
-    the AC calibration prior's curvature, for the same reason."""
+    the AC calibration prior's curvature, for the same reason: the first segment's
+    ``priors.cal`` and, with time segments, the AC half of the random walk between them
+    (``priors.cal_walk``, block-tridiagonal over the segments), which is what regularises a
+    later segment's AC calibration as ``priors.cal`` does the first's."""
     if not lay.parallax and not (ac_cal and lay.calibration):
         return nm_lik
     curv = jnp.zeros((lay.n_src, lay.ns))
@@ -355,7 +359,15 @@ def gauge_matrix(lay: Layout, nm_lik, theta_s, prior, order: str = elimination.S
         _, _, cg, _ = solver.prior_terms(prior.loc_g, prior.kind_g, prior.loc_g, prior.scale_g, prior.df_g)
         curv_g = jnp.where(jnp.asarray(_ac_cal_cells(lay)), cg, 0.0)
     ce, cr = elimination.split(lay, order, curv, curv_g)
-    return nm_lik._replace(D=nm_lik.D + ce[:, :, None] * jnp.eye(nm_lik.D.shape[-1])[None], Gg=nm_lik.Gg + jnp.diag(cr))
+    d = np.arange(cr.shape[0])  # one scatter-add into the (large) global block: its diagonal,
+    rows, cols, vals = d, d, cr
+    if ac_cal and lay.calibration and lay.n_seg > 1:  # and the walk (the calibration block trails in both orders)
+        a, b = (len(d) - lay.n_cal + i for i in _ac_walk_pairs(lay))
+        w = jnp.full(len(a), prior.walk_prec)
+        rows, cols, vals = np.concatenate([d, a, b, a, b]), np.concatenate([d, a, b, b, a]), \
+            jnp.concatenate([cr, w, w, -w, -w])
+    return nm_lik._replace(D=nm_lik.D + ce[:, :, None] * jnp.eye(nm_lik.D.shape[-1])[None],
+                           Gg=nm_lik.Gg.at[rows, cols].add(vals))
 
 
 def problem(tree: xr.DataTree, card: dict):
@@ -566,7 +578,8 @@ def truth_in_gauge(res: MapResult, truth: xr.Dataset, n_iter: int = 6) -> dict:
     * ``all_2d`` (and a flat ``priors.cal``): flat priors, the data's weights alone (the
       earlier model's convention; parallax keeps its prior, not a gauge mode);
     * otherwise (:func:`ac_cal_by_prior`, the default ``"gaia"``): every prior of the fit,
-      centred at the truth, so the metric is the posterior precision ``H = J^T W J + P``.
+      centred at the truth (the calibration random walk between time segments at the truth's
+      segment differences), so the metric is the posterior precision ``H = J^T W J + P``.
       Then ``estimate - truth_in_gauge = K (J^T W e - P theta_true)`` with ``K`` the
       constrained inverse of ``H``, whose covariance over the noise ``e`` and a truth drawn
       from the prior is ``K H K = K``, the fit's constrained Laplace covariance: the z-scores
@@ -581,15 +594,28 @@ def truth_in_gauge(res: MapResult, truth: xr.Dataset, n_iter: int = 6) -> dict:
     kind_s, kind_g = np.asarray(res.prior.kind_s), np.asarray(res.prior.kind_g)
     keep = np.zeros(lay.ns, bool)  # parallax is regularised by its prior (not a gauge mode), at the prior's mean
     keep[lay.ns - 1] = lay.parallax
+    order = getattr(res, "order", elimination.STARS)
+    walk_at_truth = None
     if ac_cal_by_prior(res.card):  # the posterior-precision metric: every prior, centred at the truth
         loc_s = np.where(keep[None], np.asarray(res.prior.loc_s), np.asarray(ts))
-        flat = res.prior._replace(loc_s=loc_s, loc_g=np.asarray(tg), walk_prec=0.0 * np.asarray(res.prior.walk_prec))
+        metric = res.prior._replace(loc_s=loc_s, loc_g=np.asarray(tg))
+        if lay.n_seg > 1:  # the random walk too, centred at the truth's segment differences
+            walk_at_truth = solver.walk_terms(lay, tg[lay.n_plate:], res.prior.walk_prec)[0]
     else:  # flat priors, except for parallax
-        flat = res.prior._replace(kind_s=np.where(keep[None], kind_s, 0).astype(kind_s.dtype),
-                                  kind_g=np.zeros_like(kind_g), walk_prec=0.0 * np.asarray(res.prior.walk_prec))
+        metric = res.prior._replace(kind_s=np.where(keep[None], kind_s, 0).astype(kind_s.dtype),
+                                    kind_g=np.zeros_like(kind_g), walk_prec=0.0 * np.asarray(res.prior.walk_prec))
+    cons = res.constraints.arrays()
     for _ in range(n_iter):
-        ts, tg, step = solver.gn_step(lay, ts, tg, data_t, res.index, flat, res.constraints.arrays(),
-                                      order=getattr(res, "order", elimination.STARS))
+        if walk_at_truth is None:
+            ts, tg, step = solver.gn_step(lay, ts, tg, data_t, res.index, metric, cons, order=order)
+        else:  # gn_step with the walk's gradient taken about the truth (the walk has no location of its own)
+            r, Js, Jg = solver.linearize(lay, ts, tg, data_t, res.index)
+            nm = solver.add_prior(solver.assemble_jit(lay, r, Js, Jg, res.index, jnp.ones_like(r), order=order),
+                                  ts, tg, metric, False, lay, order)
+            nm = nm._replace(gg=nm.gg.at[-lay.n_cal:].add(-walk_at_truth))
+            fac, norm = solver.factorize(nm, elimination.split_constraints(lay, order, cons))
+            ts, tg, step = solver.step_with(lay, ts, tg, data_t, res.index, cons, fac, norm, Js, Jg, nm.gs, nm.gg,
+                                            order)
         if float(step) < 1e-4 * C.UAS2RAD:
             break
     return _unpack(lay, ts, tg)

@@ -295,15 +295,10 @@ def test_a_segment_cell_with_too_few_stars_is_named(tiny_sim, what, ac_cal_prior
         fit.check_determined(lay, short, ac_cal_prior=ac_cal_prior)
 
 
-def test_the_walk_is_in_the_gauge_matrix_where_ac_calibration_is_left_to_the_prior(tiny_sim):
-    """With the AC calibration left to the priors (``ac_cal``) the gauge analysis reads the AC
-    half of the random walk as it reads segment 1's ``priors.cal``: the matrix gains exactly
-    the walk's AC Hessian (built here from ``Layout.cal_index``, ``_walk_rows``, to rounding);
-    and in two segments (tiny card, every window 2-D) the walk lifts exactly segment 2's copies
-    of the AC column modes (offset and zeta-slope per FoV and column: 2 x 2 x 4 = 16
-    directions), and a segment-2 cell measured AC by one star, which without the walk leaves
-    its 2 unseen coefficients as 2 more null directions, adds none (counted by the dense
-    eigen-decomposition, below gauge.NULL_THRESHOLD_SEGMENTED, with a gap of > 100 above)."""
+def _gauge_matrices(tiny_sim):
+    """The tiny card in two segments, every window 2-D: the layout, data, start, the prior, and
+    ``matrix(data, prior)``, the gauge analysis' matrix with the AC calibration left to the
+    priors (``ac_cal``), in the stars-first order."""
     import jax.numpy as jnp
 
     from diffastro_bayes.solver import order as elimination
@@ -312,20 +307,39 @@ def test_the_walk_is_in_the_gauge_matrix_where_ac_calibration_is_left_to_the_pri
     lay, data = fit.layout_from(tiny_sim, card), fit.data_from(tiny_sim, card)
     idx, prior = solver.build_index(lay, data), solver.prior_vectors(card, lay)
     ts, tg = fit.initial_guess(lay, data)
-    no_walk = prior._replace(walk_prec=0.0 * prior.walk_prec)
 
     def matrix(d, pr):
         r, Js, Jg = solver.linearize(lay, ts, tg, d, idx)
         nm = solver.assemble_jit(lay, r, Js, Jg, idx, jnp.ones_like(r), order=stars)
         return fit.gauge_matrix(lay, nm, ts, pr, stars, ac_cal=True)
 
+    return lay, data, prior, matrix
+
+
+def test_the_walk_is_in_the_gauge_matrix_where_ac_calibration_is_left_to_the_prior(tiny_sim):
+    """With the AC calibration left to the priors (``ac_cal``) the gauge analysis reads the AC
+    half of the random walk as it reads segment 1's ``priors.cal``: the matrix gains exactly
+    the walk's AC Hessian (built here from ``Layout.cal_index``, ``_walk_rows``; to 1e-9 of the
+    walk's precision), and nothing in AL."""
+    lay, data, prior, matrix = _gauge_matrices(tiny_sim)
     walk = 0.5 * C.MAS2RAD  # the default priors.cal_walk.scale
     assert float(prior.walk_prec) == pytest.approx(walk**-2, rel=1e-12)
     Pw = _walk_rows(lay, walk).tocsc()[:, lay.n_src * lay.ns:]
     Pac = Pw[Pw.shape[0] // 2:]  # the AC rows (direction 1)
-    full_w, full_0 = matrix(data, prior), matrix(data, no_walk)
-    diff = np.asarray(full_w.Gg) - np.asarray(full_0.Gg)
+    diff = np.asarray(matrix(data, prior).Gg) - np.asarray(matrix(data, prior._replace(walk_prec=0.0 * prior.walk_prec)).Gg)
     np.testing.assert_allclose(diff, (Pac.T @ Pac).toarray(), rtol=0, atol=1e-9 * walk**-2)
+
+
+@pytest.mark.slow
+def test_the_walk_lifts_the_later_segments_ac_modes_and_one_star_cells(tiny_sim):
+    """In two segments (tiny card, every window 2-D, ``ac_cal``) the walk in the gauge matrix
+    lifts exactly segment 2's copies of the AC column modes (offset and zeta-slope per FoV and
+    column: 2 x 2 x 4 = 16 directions), and a segment-2 cell measured AC by one star, which
+    without the walk leaves its 2 unseen coefficients as 2 more null directions, adds none
+    (counted by the dense eigen-decomposition, below gauge.NULL_THRESHOLD_SEGMENTED, with a gap
+    of > 100 above; ~6-9 s under load, hence slow)."""
+    lay, data, prior, matrix = _gauge_matrices(tiny_sim)
+    no_walk = prior._replace(walk_prec=0.0 * prior.walk_prec)
     short, _ = _short_cell(lay, data, 1, 1)
 
     def n_null(nm):  # the dense eigen-decomposition of the Jacobi-scaled Schur complement
@@ -334,6 +348,6 @@ def test_the_walk_is_in_the_gauge_matrix_where_ac_calibration_is_left_to_the_pri
         assert rel[k] / rel[k - 1] > 100  # a clean gap at the segmented threshold
         return k
 
-    n_full, n_short, n_short_0 = n_null(full_w), n_null(matrix(short, prior)), n_null(matrix(short, no_walk))
+    n_full, n_short, n_short_0 = n_null(matrix(data, prior)), n_null(matrix(short, prior)), n_null(matrix(short, no_walk))
     assert n_short == n_full
     assert n_short_0 - n_short == 2 * 2 * lay.n_cols + 2

@@ -42,7 +42,7 @@ _TARGET_PRIORS = {"cal": {"family": "flat"}, "pm": {"population": False}}
 TARGET_TESTS = {"card": "default", "overrides": {"targets": {"gmag": 13.0}, "priors": _TARGET_PRIORS,
                                                  "observations": {"model": "all_2d"}},
                 "scales": (0.5, 1.0, 2.0, 4.0), "seeds_noise": range(1), "seeds_distance": range(41),
-                "n_targets": 50, "n_bins": 5, "seeds_redraw": (0, 6), "n_redraws": (140, 204)}
+                "n_targets": 50, "n_bins": 5, "seeds_redraw": (0, 6), "n_redraws": (140, 750)}
 """The paper's two target tests (:func:`report.targets.run_target_tests`): the default card
 with a flat calibration prior, G = 13 targets on a line along scan to 0.24 deg, held out;
 (a) 4 noise scales x 1 seed (the same noise, scaled), (b) 41 seeds x 50 targets in 5

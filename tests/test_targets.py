@@ -267,8 +267,8 @@ def xr_without(tree, name):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="fails on the 'gaia' default card (measured 2026-12-15: held out / joint z sd "
-                   "0.933 / 0.932, zeta0 0.89, pm_zeta 0.80): a G = 14 target's AC proper motion is shaped by "
-                   "the weakly informative pm prior (README Status); passed with the all-2-D default (sd 1.008)")
+                   "0.933 / 0.932, zeta0 mean -0.18 sd 0.89, pm_zeta sd 0.80; not understood, README Status); "
+                   "passed with the all-2-D default (sd 1.008)")
 def test_target_z_scores_over_20_seeds_in_both_modes():
     """Default card (weakly informative pm prior: every latent fixed by the data, as in
     tests/test_recovery.py) with 40 targets of G = 14 uniform in a disc of 0.24 deg about

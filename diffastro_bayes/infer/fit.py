@@ -645,27 +645,18 @@ def truth_in_gauge(res: MapResult, truth: xr.Dataset, n_iter: int = 6) -> dict:
     keep = np.zeros(lay.ns, bool)  # parallax is regularised by its prior (not a gauge mode), at the prior's mean
     keep[lay.ns - 1] = lay.parallax
     order = getattr(res, "order", elimination.STARS)
-    walk_at_truth = None
+    cal_shift = None  # the random walk's gradient about the truth's segment differences (it has no location of its own)
     if ac_cal_by_prior(res.card):  # the posterior-precision metric: every prior, centred at the truth
         loc_s = np.where(keep[None], np.asarray(res.prior.loc_s), np.asarray(ts))
         metric = res.prior._replace(loc_s=loc_s, loc_g=np.asarray(tg))
         if lay.n_seg > 1:  # the random walk too, centred at the truth's segment differences
-            walk_at_truth = solver.walk_terms(lay, tg[lay.n_plate:], res.prior.walk_prec)[0]
+            cal_shift = -solver.walk_terms(lay, tg[lay.n_plate:], res.prior.walk_prec)[0]
     else:  # flat priors, except for parallax
         metric = res.prior._replace(kind_s=np.where(keep[None], kind_s, 0).astype(kind_s.dtype),
                                     kind_g=np.zeros_like(kind_g), walk_prec=0.0 * np.asarray(res.prior.walk_prec))
     cons = res.constraints.arrays()
     for _ in range(n_iter):
-        if walk_at_truth is None:
-            ts, tg, step = solver.gn_step(lay, ts, tg, data_t, res.index, metric, cons, order=order)
-        else:  # gn_step with the walk's gradient taken about the truth (the walk has no location of its own)
-            r, Js, Jg = solver.linearize(lay, ts, tg, data_t, res.index)
-            nm = solver.add_prior(solver.assemble_jit(lay, r, Js, Jg, res.index, jnp.ones_like(r), order=order),
-                                  ts, tg, metric, False, lay, order)
-            nm = nm._replace(gg=nm.gg.at[-lay.n_cal:].add(-walk_at_truth))
-            fac, norm = solver.factorize(nm, elimination.split_constraints(lay, order, cons))
-            ts, tg, step = solver.step_with(lay, ts, tg, data_t, res.index, cons, fac, norm, Js, Jg, nm.gs, nm.gg,
-                                            order)
+        ts, tg, step = solver.gn_step(lay, ts, tg, data_t, res.index, metric, cons, order=order, cal_shift=cal_shift)
         if float(step) < 1e-4 * C.UAS2RAD:
             break
     return _unpack(lay, ts, tg)

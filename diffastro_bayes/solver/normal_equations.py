@@ -530,20 +530,24 @@ def kkt_solve(fac: Factor, rs, rg, rc):
 # --- Gauss-Newton ------------------------------------------------------------------------
 
 
-def gn_step(lay: Layout, theta_s, theta_g, data, idx, prior, cons, t_df=None, order=STARS):
+def gn_step(lay: Layout, theta_s, theta_g, data, idx, prior, cons, t_df=None, order=STARS, cal_shift=None):
     """One (IRLS-)Gauss-Newton step; returns the new state and the largest prediction change [rad]."""
-    return gn_step_factor(lay, theta_s, theta_g, data, idx, prior, cons, t_df, order)[:3]
+    return gn_step_factor(lay, theta_s, theta_g, data, idx, prior, cons, t_df, order, cal_shift)[:3]
 
 
-def gn_step_factor(lay: Layout, theta_s, theta_g, data, idx, prior, cons, t_df=None, order=STARS):
+def gn_step_factor(lay: Layout, theta_s, theta_g, data, idx, prior, cons, t_df=None, order=STARS, cal_shift=None):
     """:func:`gn_step`, also returning the factorisation of the step's normal equations
     (at the step's starting point) and the constraints' row norms: for a Gaussian
     likelihood with normal or flat priors it is the Fisher matrix the Laplace covariance
     needs, and it serves :func:`chord_step`.  The factorisation is in the layout of the
-    elimination ``order`` (:mod:`solver.order`)."""
+    elimination ``order`` (:mod:`solver.order`).  ``cal_shift`` (n_cal,): added to the
+    calibration block's gradient (it trails the global block in every order), e.g. the
+    random walk's gradient taken about another point than zero differences."""
     r, Js, Jg = linearize(lay, theta_s, theta_g, data, idx)
     w, _ = obs_weights(r, t_df)
     nm = add_prior(assemble_jit(lay, r, Js, Jg, idx, w, order=order), theta_s, theta_g, prior, False, lay, order)
+    if cal_shift is not None:
+        nm = nm._replace(gg=nm.gg.at[-lay.n_cal:].add(cal_shift))
     fac, norm = factorize(nm, split_constraints(lay, order, cons))
     return (*step_with(lay, theta_s, theta_g, data, idx, cons, fac, norm, Js, Jg, nm.gs, nm.gg, order), fac, norm)
 
